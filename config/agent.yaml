@@ -42,7 +42,7 @@
       wire_voxel_m: 1.0
       wire_max_points: 8000
     descriptor:
-      model: scancontext
+      model: bev_spectrum
     store:
       max_entries: 2000
       max_bytes: 268435456

@@ -8,6 +8,7 @@
       sequence_length: 7
       max_sequence_cost: 0.35
       max_relative_cost: 0.5
+      min_cost_zscore: 3.0
       num_zones: 3
       max_zone_ratio: 2.0
       max_candidates: 1500
@@ -66,3 +67,4 @@
     max_buffered_per_segment: 2000
     consistency_tolerance_m: 3.0
     max_consistency_rounds: 3
+    ambiguity_ratio: 1.0

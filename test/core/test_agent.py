@@ -20,7 +20,7 @@ def test_config_file_mirrors_the_dataclass():
     cfg = load_yaml(AgentConfig, ROOT / "config" / "agent.yaml")
     assert cfg == AgentConfig()
     assert cfg.keyframe.spacing_m == 5.0 and cfg.submap.radius_m == 50.0 and cfg.submap.voxel_m == 0.5
-    assert cfg.descriptor.model == "scancontext"
+    assert cfg.descriptor.model == "bev_spectrum"
     with pytest.raises(ConfigError, match="spacing_mm"):
         from_dict(AgentConfig, {"keyframe": {"spacing_mm": 5.0}})
     with pytest.raises(ConfigError):
@@ -78,7 +78,7 @@ def test_keyframes_of_a_synthetic_drive(synthetic_run):
     assert np.all(np.abs(gaps - 5.0) < 0.6)
     for k in kfs:
         assert k.descriptor.dtype == np.float32 and abs(np.linalg.norm(k.descriptor) - 1.0) < 1e-5
-        assert k.model == "scancontext"
+        assert k.model == "bev_spectrum"
         assert k.submap is not None and k.submap.dtype == np.float32
         np.testing.assert_array_equal(pipe.get_submap("robotA", k.index), k.submap)
     # the sub-map lies in the keyframe frame: the facades at y = +-12 (+-12.5)

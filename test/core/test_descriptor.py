@@ -18,7 +18,7 @@ from descriptor_synth import rotate, synthetic_set, town
 def test_registry_names_and_errors() -> None:
     names = available_descriptors()
     assert names[0] == "fused"
-    assert set(names) == {"fused", "point", "projection", "scancontext"}
+    assert set(names) == {"fused", "point", "projection", "scancontext", "bev_spectrum"}
     with pytest.raises(ConfigError):
         get_descriptor("nope")
 
@@ -53,6 +53,31 @@ def test_scancontext_yaw_search_recovers_rotation(sectors: int) -> None:
     d_other, _ = distance(sc.matrix(town(2)), a)
     assert d_other > 2 * d
     assert float(sc.compute(pts) @ sc.compute(rotate(pts, yaw))) > 0.98
+
+
+def test_bev_spectrum_ignores_offsets_and_reverse_but_tells_places_apart() -> None:
+    bev = get_descriptor("bev_spectrum")
+    assert bev.name == "bev_spectrum"
+    pts = town(4)
+    v = bev.compute(pts)
+    assert v.dtype == np.float32 and v.shape == (bev.dim,)
+    assert abs(float(np.linalg.norm(v)) - 1.0) < 1e-5
+    e = bev.compute(np.zeros((0, 3)))
+    assert e.shape == (bev.dim,) and abs(float(np.linalg.norm(e)) - 1.0) < 1e-5
+    # a reverse traversal (180 deg) conjugates the spectrum: same magnitudes, exactly
+    # (for a cloud inside the view, whose cells the flip maps onto cells)
+    inner = pts[np.abs(pts[:, :2]).max(axis=1) < 39.0]
+    flipped = rotate(inner, np.pi)
+    assert float(bev.compute(inner) @ bev.compute(flipped)) > 0.99999
+    # the other lane, or a few metres along the road: nearly the same vector
+    lateral = [float(v @ bev.compute(pts + np.array([dx, dy, 0.0]))) for dx, dy in [(0, 4), (3, -2), (0, -4)]]
+    others = [float(v @ bev.compute(town(s))) for s in range(5, 10)]
+    assert min(lateral) > max(others)
+    # relative to the distance to other places, the 4 m offset moves Scan Context far more
+    sc = get_descriptor("scancontext")
+    sc_lateral = float(sc.compute(pts) @ sc.compute(pts + np.array([0.0, 4.0, 0.0])))
+    sc_others = max(float(sc.compute(pts) @ sc.compute(town(s))) for s in range(5, 10))
+    assert (1 - lateral[0]) / (1 - max(others)) < 0.5 * (1 - sc_lateral) / (1 - sc_others)
 
 
 def test_scancontext_batch_distances_match_pairwise() -> None:

@@ -199,6 +199,36 @@ def test_a_contradicted_overlap_is_undone(offline, monkeypatch):
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
 
 
+def test_a_segment_whose_registrations_disagree_is_held_out(offline, monkeypatch):
+    """The same 10 m error on A-B: A's kept placement (A-C) outweighs the rejected one by
+    only ~10 %, B's (B-C) by ~50 %. Under an ambiguity ratio between the two, A is held
+    out of the cluster (both its overlaps dropped, B-C stays) instead of being placed on
+    thin evidence."""
+    segs, ref = offline
+    wrong = min(ref.weights, key=ref.weights.get)
+    assert wrong == ("A", "B")
+    real = server_mod.MergeServer._verify
+
+    def corrupted(self, h):
+        reg, T_rough, pairs = real(self, h)
+        if reg is not None and (h.seg_a, h.seg_b) == wrong:
+            reg = dict(reg, T_a_b=(make_T(None, [10.0, 0.0, 0.0]) @ np.asarray(reg["T_a_b"])).tolist())
+        return reg, T_rough, pairs
+
+    monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
+    ratio_a = ref.weights[wrong] / ref.weights[("A", "C")]  # rejected / kept weight of A
+    ratio_b = ref.weights[wrong] / ref.weights[("B", "C")]  # ... and of B (lower)
+    assert ratio_b < ratio_a < 1.0  # the default (1.0) keeps both: the test above
+    ratio = 0.5 * (ratio_a + ratio_b)
+    r = _run(_all_keyframes(segs), config=ServerConfig(ambiguity_ratio=ratio))
+    reason = {(o.seg_a, o.seg_b): o.reason for o in r.overlaps}
+    assert reason[("A", "C")].startswith("ambiguous: A")
+    assert reason[("A", "B")].startswith("contradicted by its cluster")
+    assert reason[("B", "C")] == ""
+    assert sorted(r.clusters) == [["A"], ["B", "C"], ["D"]]
+    assert placement_error_m(segs, "B", "C", r.T_map_odom["C"]) < 0.5
+
+
 def test_config_file_mirrors_the_defaults():
     cfg = load_yaml(ServerConfig, ROOT / "config" / "server.yaml")
     assert cfg == ServerConfig()

@@ -110,6 +110,28 @@ def test_submap_in_keyframe_frame_known_answer():
     # a keyframe extracted after the vehicle passed: keyframe 1 at x=5 sees the box too
     kf1, sub1 = out[1]
     np.testing.assert_allclose(kf1.T_odom_keyframe[:3, 3], [5.0, 0.0, 0.0])
+    # the travel direction (world +x) in the frame of the sensor yawed by 0.4 rad
+    assert all(abs(p.travel_yaw_rad + yaw) < 1e-6 for p, _ in out)
+
+
+def test_travel_yaw_is_the_tangent_on_a_curve():
+    """A sensor mounted 90 deg to the left of the direction of travel, on a circle of radius 20 m."""
+    b = SubmapBuilder(KeyframeConfig(spacing_m=5.0), SubmapConfig(radius_m=10.0, extract_after_m=10.0))
+    pts = np.random.default_rng(0).uniform(-5, 5, size=(200, 3))
+    radius, step, mount = 20.0, 0.5, np.pi / 2
+    out = []
+    for i in range(120):
+        a = i * step / radius  # arc angle; the path's tangent has yaw a + 90 deg
+        T = make_T(rot_z(a + np.pi / 2 + mount), [radius * np.cos(a), radius * np.sin(a), 0.0])
+        out += b.add(i, T, pts, step if i else 0.0)
+    assert len(out) >= 8
+    # interior keyframes (full chord on both sides): the tangent, exactly up to sampling
+    for p, _ in out[1:]:
+        assert abs(np.angle(np.exp(1j * (p.travel_yaw_rad + mount)))) < np.radians(0.5)
+    # the first keyframe only has the chord ahead: off by half its arc angle at most
+    assert abs(np.angle(np.exp(1j * (out[0][0].travel_yaw_rad + mount)))) < 2.5 / radius
+    # the trajectory kept for the chords stays short
+    assert len(b._track_m) < 60
 
 
 def test_extraction_waits_for_extract_after_m():

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.errors import AutoMergeError, ConfigError
+from automerge_core.geometry import rot_z
 from automerge_core.odometry import GravityConfig, Odometry, OdometryConfig
 from automerge_core.submap import (
     KeyframeConfig,
@@ -65,11 +66,12 @@ log = logging.getLogger(__name__)
 class DescriptorConfig:
     """Place descriptor of the sub-maps.
 
-    model: registry name for automerge_core.descriptor.get_descriptor ("scancontext"
-        until the fused network's weights ship; then "fused").
+    model: registry name for automerge_core.descriptor.get_descriptor. The default,
+        "bev_spectrum", finds reverse and other-lane traversals that Scan Context
+        and the shipped fused network miss (docs/descriptors.md has the figures).
     """
 
-    model: str = "scancontext"
+    model: str = "bev_spectrum"
 
 
 @dataclass
@@ -399,7 +401,10 @@ class AgentPipeline:
         for pk, submap in finals:
             t0 = time.perf_counter()
             try:
-                desc = np.asarray(self.descriptor.compute(submap), dtype=np.float32)
+                # descriptors see the sub-map in the travel frame (x along the path): the same
+                # for every robot whatever its sensor's mounting yaw (bev_spectrum needs it)
+                travel = submap @ rot_z(pk.travel_yaw_rad).astype(np.float32)
+                desc = np.asarray(self.descriptor.compute(travel), dtype=np.float32)
             except AutoMergeError as exc:
                 log.warning("agent %s: no descriptor for keyframe %s/%d: %s", self.agent_id, seg, pk.index, exc)
                 self._count("descriptor_errors")

@@ -26,6 +26,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--weights", type=Path, default=None, help="network weights (default: shipped)")
     parser.add_argument("--max-queries", type=int, default=0, help="query keyframes at most (0: all)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the query perturbations")
+    parser.add_argument("--yaws-deg", default=None, metavar="LIST",
+                        help="query yaw rotations, comma-separated (default: the paper's 0,15,30,90,180); "
+                             "0,180 evaluates descriptors that need the travel frame (bev_spectrum)")
     parser.add_argument("--threads", type=int, default=2, help="torch CPU threads")
 
 
@@ -52,6 +55,11 @@ def run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.threads)
     embedders = make_embedders(names, args.weights)
     cfg = EvalConfig(max_queries=args.max_queries, seed=args.seed)
+    if args.yaws_deg:
+        try:
+            cfg.yaws_deg = tuple(float(y) for y in args.yaws_deg.split(","))
+        except ValueError:
+            raise ConfigError(f"bad --yaws-deg {args.yaws_deg!r}; expected e.g. 0,180") from None
     summary = {}
     for d in args.sim:
         res = evaluate_submaps(load_sim_submaps(d), embedders, cfg)

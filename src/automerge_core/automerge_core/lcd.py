@@ -13,10 +13,13 @@ Pipeline for one pair of segments (a, b):
    segment grows only the new rows/columns are computed (a cell's value never
    changes once its whole window exists);
 3. candidates: the best cell of every row and of every column, per direction,
-   whose cost is under ``max_sequence_cost`` and under ``max_relative_cost``
-   times the pair's mean sequence cost (adaptive: descriptors such as Scan
-   Context are all-positive, so their cosine distances are small everywhere
-   and only the contrast with the pair's typical cost is meaningful);
+   whose cost is under ``max_sequence_cost`` and stands out from the pair's
+   typical cost: under ``max_relative_cost`` times the pair's mean sequence
+   cost, or ``min_cost_zscore`` standard deviations below it (adaptive:
+   all-positive descriptors have small cosine distances everywhere, so only the
+   contrast with the pair's own costs is meaningful; the relative bound suits
+   widely spread costs such as Scan Context's, the z-score tightly concentrated
+   ones such as the BEV spectrum's, where half the mean lies ~5 SD out);
 4. k-means "zones" of the candidates by feature distance (1-D k-means on the
    sequence cost); the lowest zones are kept (adaptive threshold);
 5. RANSAC with the paper's edge-length consistency: two matches (i, j) and
@@ -58,7 +61,10 @@ class LcdConfig:
         distance along its window (descriptors are unit vectors: 0 identical,
         1 orthogonal).
     max_relative_cost: a candidate's cost must also be at most this fraction
-        of the mean sequence cost over the whole pair (scale-free bound).
+        of the mean sequence cost over the whole pair (scale-free bound)...
+    min_cost_zscore: ...or at least this many standard deviations of the pair's
+        sequence costs below their mean (whichever admits more; about the
+        chance level of a row minimum, so zones, RANSAC and geometry decide).
     num_zones: k of the 1-D k-means that splits candidates into zones by
         feature distance.
     max_zone_ratio: zones are kept in order of increasing centre while their
@@ -80,6 +86,7 @@ class LcdConfig:
     sequence_length: int = 7
     max_sequence_cost: float = 0.35
     max_relative_cost: float = 0.5
+    min_cost_zscore: float = 3.0
     num_zones: int = 3
     max_zone_ratio: float = 2.0
     max_candidates: int = 1500
@@ -256,7 +263,8 @@ class PairMatcher:
         self.na = 0  # number of keyframes whose rows are final
         self.nb = 0
         self.state = {d: _DirectionState() for d in DIRECTIONS}
-        self.cost_sum = 0.0  # sum and count of every sequence cost computed (both directions)
+        self.cost_sum = 0.0  # sum, sum of squares and count of every sequence cost computed
+        self.cost_sq_sum = 0.0  # (both directions): the pair's cost distribution
         self.cost_count = 0
 
     def _compute(self, A: np.ndarray, B: np.ndarray, rows: tuple[int, int], cols: tuple[int, int]) -> None:
@@ -279,6 +287,7 @@ class PairMatcher:
             Sr = sequence_costs(D[:, ::-1], L)[:, ::-1]
             self.state["reverse"].merge_block(Sr, r_lo, c0)
             self.cost_sum += float(Sf.sum(dtype=np.float64)) + float(Sr.sum(dtype=np.float64))
+            self.cost_sq_sum += float(np.square(Sf, dtype=np.float64).sum() + np.square(Sr, dtype=np.float64).sum())
             self.cost_count += 2 * Sf.size
 
     def grow(self, desc_a: np.ndarray, desc_b: np.ndarray) -> bool:
@@ -303,9 +312,12 @@ class PairMatcher:
     def candidates(self, direction: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(idx_a, idx_b, cost) of the row and column minima under the cost bound."""
         st = self.state[direction]
-        thr = self.config.max_sequence_cost
+        cfg = self.config
+        thr = cfg.max_sequence_cost
         if self.cost_count:
-            thr = min(thr, self.config.max_relative_cost * self.cost_sum / self.cost_count)
+            mean = self.cost_sum / self.cost_count
+            sd = np.sqrt(max(self.cost_sq_sum / self.cost_count - mean**2, 0.0))
+            thr = min(thr, max(cfg.max_relative_cost * mean, mean - cfg.min_cost_zscore * sd))
         r = np.nonzero(st.row_val <= thr)[0]
         c = np.nonzero(st.col_val <= thr)[0]
         ia = np.concatenate([r, st.col_arg[c]])

@@ -63,6 +63,12 @@ class ServerConfig:
     consistency_tolerance_m: an overlap whose closures' median residual in its
         cluster's optimized graph exceeds this is contradicted and dropped.
     max_consistency_rounds: drop-and-recluster rounds per update.
+    ambiguity_ratio: a segment whose contradicted overlaps weigh at least this
+        times its remaining ones is held out of its cluster (all its overlaps
+        dropped for this update): its registrations disagree about where it lies,
+        the mark of look-alike streets, and at 1.0 the placement kept has no
+        majority of the evidence. It rejoins once its kept placement outweighs
+        the rejected ones (longer overlaps, more segments).
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -75,12 +81,15 @@ class ServerConfig:
     max_buffered_per_segment: int = 2000
     consistency_tolerance_m: float = 3.0
     max_consistency_rounds: int = 3
+    ambiguity_ratio: float = 1.0
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.clustering, self.backend, self.auth):
             part.validate()
         if self.consistency_tolerance_m <= 0 or self.max_buffered_per_segment < 0:
             raise ConfigError("consistency_tolerance_m > 0 and max_buffered_per_segment >= 0 required")
+        if self.ambiguity_ratio <= 0:
+            raise ConfigError("ambiguity_ratio must be > 0")
 
 
 @dataclass
@@ -473,6 +482,7 @@ class MergeServer:
                 overlaps.append((h, reg, T_rough))
         accepted = [k for k, (h, reg, _) in enumerate(overlaps) if reg is not None and reg["accepted"]]
         contradicted: dict[int, str] = {}
+        by_residual: list[int] = []  # the contradicted ones the optimized graphs disagree with
         for _round in range(self.config.max_consistency_rounds + 1):
             live = [k for k in accepted if k not in contradicted]
             weights: dict[tuple[str, str], float] = {}
@@ -496,15 +506,40 @@ class MergeServer:
                     cand = (overlap_weight(h.length_m, h.feature_distance, ccfg), -r, k)
                     if c not in weakest or cand < weakest[c]:
                         weakest[c] = cand
-            if not weakest or _round == self.config.max_consistency_rounds:
+            if _round == self.config.max_consistency_rounds:
                 break
+            if not weakest:
+                held_out = self._ambiguous(overlaps, live, by_residual)
+                if not held_out:
+                    break
+                for k in live:
+                    h = overlaps[k][0]
+                    seg = h.seg_a if h.seg_a in held_out else h.seg_b if h.seg_b in held_out else None
+                    if seg is not None:
+                        contradicted[k] = f"ambiguous: {seg}'s overlaps place it inconsistently"
+                continue
             for _, neg_r, k in weakest.values():
                 contradicted[k] = f"contradicted by its cluster (median residual {-neg_r:.1f} m)"
+                by_residual.append(k)
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
         result = self._result(segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                               contradicted, weights)
         self.store.replace_ledger([_record_dict(o) for o in result.overlaps], weights)
         return result
+
+    def _ambiguous(self, overlaps, live: list[int], contradicted: list[int]) -> set[str]:
+        """Segments whose contradicted overlaps weigh >= ambiguity_ratio of their live ones."""
+        ccfg = self.config.clustering
+        live_w: dict[str, float] = {}
+        contra_w: dict[str, float] = {}
+        for ks, acc in ((live, live_w), (contradicted, contra_w)):
+            for k in ks:
+                h = overlaps[k][0]
+                w = overlap_weight(h.length_m, h.feature_distance, ccfg)
+                for seg in (h.seg_a, h.seg_b):
+                    acc[seg] = acc.get(seg, 0.0) + w
+        return {seg for seg, w in contra_w.items()
+                if seg in live_w and w >= self.config.ambiguity_ratio * live_w[seg]}
 
     def _solve(self, clusters: list[list[str]], live: list[int],
                overlaps: list[tuple[OverlapHypothesis, dict | None, np.ndarray]]):

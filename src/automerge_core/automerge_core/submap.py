@@ -46,13 +46,17 @@ class KeyframeConfig:
     """Keyframe selection.
 
     spacing_m: travelled distance between keyframes (the paper: 5 m).
+    travel_chord_m: the direction of travel at a keyframe is that of the chord
+        between the trajectory points half this distance before and after it [m]
+        (a centred chord is tangent to a circular arc, so curves do not bias it).
     """
 
     spacing_m: float = 5.0
+    travel_chord_m: float = 5.0
 
     def validate(self) -> None:
-        if self.spacing_m <= 0:
-            raise ConfigError("keyframe.spacing_m must be > 0")
+        if self.spacing_m <= 0 or self.travel_chord_m <= 0:
+            raise ConfigError("keyframe.spacing_m and keyframe.travel_chord_m must be > 0")
 
 
 @dataclass
@@ -200,12 +204,17 @@ def principal_yaw(points: np.ndarray) -> float:
 
 @dataclass
 class PendingKeyframe:
-    """A keyframe whose sub-map is not extracted yet."""
+    """A keyframe whose sub-map is not extracted yet.
+
+    travel_yaw_rad: direction of travel in the keyframe frame, set when the
+    sub-map is extracted (0 until then, and when the robot barely moved).
+    """
 
     index: int
     stamp_ns: int
     T_odom_keyframe: np.ndarray
     distance_m: float
+    travel_yaw_rad: float = 0.0
 
 
 class KeyframeSelector:
@@ -248,7 +257,8 @@ class SubmapBuilder:
 
     ``add(stamp_ns, T_odom_sensor, points_sensor, step_m)`` per registered scan
     returns the keyframes whose sub-maps became final, as (PendingKeyframe,
-    submap (M, 3) float32 in the keyframe frame at ``voxel_m``).
+    submap (M, 3) float32 in the keyframe frame at ``voxel_m``); their
+    ``travel_yaw_rad`` is set from the trajectory around them.
     """
 
     def __init__(self, keyframe: KeyframeConfig, config: SubmapConfig):
@@ -262,6 +272,8 @@ class SubmapBuilder:
         self.distance_m = 0.0
         self.num_keyframes = 0
         self._pruned_at_m = 0.0
+        self._track_m: list[float] = []  # (distance, position) of recent scans, for travel_yaw
+        self._track_xyz: list[np.ndarray] = []
 
     def add(
         self, stamp_ns: int, T_odom_sensor: np.ndarray, points_sensor: np.ndarray, step_m: float
@@ -272,6 +284,8 @@ class SubmapBuilder:
         if c.max_scan_range_m > 0 and len(pts):
             pts = pts[np.einsum("ij,ij->i", pts, pts) <= c.max_scan_range_m**2]
         self.map.insert(transform_points(T_odom_sensor, pts))
+        self._track_m.append(self.distance_m)
+        self._track_xyz.append(T_odom_sensor[:3, 3].copy())
         kf = self.selector.update(stamp_ns, T_odom_sensor, self.distance_m)
         if kf is not None:
             self.pending.append(kf)
@@ -280,6 +294,7 @@ class SubmapBuilder:
         while self.pending and self.distance_m - self.pending[0].distance_m >= c.extract_after_m:
             p = self.pending.pop(0)
             out.append((p, self.extract(p)))
+        self._prune_track()
         # a pending keyframe is within its travelled distance of the vehicle, so
         # nothing its sub-map needs is farther than radius + that distance
         # (pruned every few metres, or at once when the map outgrows its bound)
@@ -295,9 +310,34 @@ class SubmapBuilder:
         self.pending = []
         return out
 
+    def _prune_track(self) -> None:
+        """Forget trajectory points no pending keyframe's chord reaches back to."""
+        oldest = self.pending[0].distance_m if self.pending else self.distance_m
+        cut = int(np.searchsorted(self._track_m, oldest - self.keyframe_config.travel_chord_m))
+        if cut > 0:
+            del self._track_m[:cut], self._track_xyz[:cut]
+
+    def travel_yaw(self, kf: PendingKeyframe) -> float:
+        """Direction of travel at a keyframe, in its frame [rad]: the centred chord of the path."""
+        if len(self._track_m) < 2:
+            return 0.0
+        half = 0.5 * self.keyframe_config.travel_chord_m
+        d = np.asarray(self._track_m)
+        xyz = np.asarray(self._track_xyz)
+        ends = np.clip([kf.distance_m - half, kf.distance_m + half], d[0], d[-1])
+        p0, p1 = (np.array([np.interp(e, d, xyz[:, i]) for i in range(3)]) for e in ends)
+        chord = kf.T_odom_keyframe[:3, :3].T @ (p1 - p0)
+        if np.hypot(chord[0], chord[1]) < 0.1 * half:  # barely moved: keep the sensor's heading
+            return 0.0
+        return float(np.arctan2(chord[1], chord[0]))
+
     def extract(self, kf: PendingKeyframe) -> np.ndarray:
-        """The keyframe's sub-map: map points within radius_m, keyframe frame, voxel_m voxels, float32."""
+        """The keyframe's sub-map: map points within radius_m, keyframe frame, voxel_m voxels, float32.
+
+        Also sets ``kf.travel_yaw_rad``.
+        """
         c = self.config
+        kf.travel_yaw_rad = self.travel_yaw(kf)
         pts = self.map.query_radius(kf.T_odom_keyframe[:3, 3], c.radius_m)
         local = transform_points(inv_T(kf.T_odom_keyframe), pts)
         return voxel_downsample(local, c.voxel_m).astype(np.float32)

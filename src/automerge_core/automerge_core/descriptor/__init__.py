@@ -1,9 +1,9 @@
-"""Place descriptors of sub-maps: the fused network, its single branches, Scan Context.
+"""Place descriptors of sub-maps: the fused network, its single branches, Scan Context, BEV spectrum.
 
 Registry (**contract**, ARCHITECTURE.md)::
 
     from automerge_core.descriptor import get_descriptor, available_descriptors
-    d = get_descriptor("fused")          # or "point", "projection", "scancontext"
+    d = get_descriptor("fused")          # or "point", "projection", "scancontext", "bev_spectrum"
     v = d.compute(points)                # (N, 3) cloud in the keyframe frame
     assert v.dtype == np.float32 and v.shape == (d.dim,)   # unit L2 norm
 
@@ -16,7 +16,9 @@ shipped in ``descriptor/weights/`` (one training run of the fused network with
 auxiliary per-branch losses; the single branches are that model's branch
 outputs). A missing weights file raises :class:`DescriptorWeightsError`; the
 network is never used with random weights. torch is imported only when a
-network descriptor is requested.
+network descriptor is requested. "bev_spectrum" (what the agents send by
+default) is invariant to lateral offsets and reverse traversals but not to other
+yaw rotations: it needs clouds in the travel frame (module ``bev_spectrum``).
 """
 
 from __future__ import annotations
@@ -39,7 +41,7 @@ __all__ = [
 
 DEFAULT_DESCRIPTOR = "fused"
 _NETWORK_NAMES = ("fused", "point", "projection")
-_NAMES = (*_NETWORK_NAMES, "scancontext")
+_NAMES = (*_NETWORK_NAMES, "scancontext", "bev_spectrum")
 
 
 class DescriptorWeightsError(AutoMergeError):
@@ -71,7 +73,7 @@ def get_descriptor(name: str = DEFAULT_DESCRIPTOR, *, weights: str | Path | None
     """A descriptor by registry name.
 
     weights: checkpoint for the network descriptors (default: the shipped
-    ``weights/fused.pt``); ignored by "scancontext".
+    ``weights/fused.pt``); ignored by the hand-crafted ones.
     Raises ConfigError for an unknown name, DescriptorWeightsError when the
     weights are missing.
     """
@@ -79,6 +81,10 @@ def get_descriptor(name: str = DEFAULT_DESCRIPTOR, *, weights: str | Path | None
         from automerge_core.descriptor.scancontext import ScanContext
 
         return ScanContext()
+    if name == "bev_spectrum":
+        from automerge_core.descriptor.bev_spectrum import BevSpectrum
+
+        return BevSpectrum()
     if name in _NETWORK_NAMES:
         path = Path(weights) if weights is not None else default_weights_path()
         if not path.is_file():
