@@ -40,8 +40,8 @@ def main() -> None:
     print(f"sub-maps: {len(clouds)} ({data.lidar}), {np.mean([len(c) for c in clouds]):.0f} points on average")
     print(f"torch threads: {torch.get_num_threads()}")
     weights = args.weights or default_weights_path()
-    for name in ("fused", "point", "projection", "scancontext"):
-        d = get_descriptor(name, weights=weights) if name != "scancontext" else get_descriptor(name)
+    for name in ("fused", "point", "projection", "scancontext", "bev_spectrum"):
+        d = get_descriptor(name, weights=weights) if name in ("fused", "point", "projection") else get_descriptor(name)
         d.compute(clouds[0])
         t = time.perf_counter()
         for c in clouds:

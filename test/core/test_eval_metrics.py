@@ -7,6 +7,7 @@ import pytest
 
 from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_precision_recall, rigid_align,
                                          wrong_merges, wrong_merges_from_poses)
+from automerge_core.eval.evaluate import clusters_match
 from automerge_core.geometry import make_T, rot_z
 
 
@@ -63,3 +64,12 @@ def test_wrong_merge_from_poses_ignores_a_common_rigid_offset():
     est["b"] = make_T(None, [6.0, 0, 0])[None] @ est["b"]  # b misplaced by 6 m
     (bad,) = wrong_merges_from_poses([["a", "b"]], est, gt)
     assert bad["segment"] == "b" and bad["error_m"] == pytest.approx(6.0)
+
+
+def test_clusters_match_counts_the_pieces_of_a_split_recording():
+    expected = [["a", "b", "c"], ["d"]]
+    assert clusters_match([["d"], ["c", "a", "b"]], expected)
+    assert clusters_match([["a", "b", "c", "c#1"], ["d"]], expected)
+    assert not clusters_match([["a", "b", "c"], ["c#1"], ["d"]], expected)  # a piece left out
+    assert not clusters_match([["a", "b"], ["c"], ["d"]], expected)
+    assert not clusters_match([["a", "b", "c", "d"]], expected)

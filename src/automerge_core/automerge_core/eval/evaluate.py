@@ -15,6 +15,7 @@ from automerge_core.eval.report import MergeOutputs
 from automerge_core.io.tum import read_tum
 
 __all__ = ["evaluate_outputs", "evaluate_run", "load_outputs", "write_markdown_report", "expected_clusters",
+           "clusters_match",
            "plot_against_ground_truth"]
 
 
@@ -37,6 +38,14 @@ def expected_clusters(segments: list[str], overlaps: list[dict], min_length_m: f
     return connected_components(sorted(segments), links)
 
 
+def clusters_match(found: list[list[str]], expected: list[list[str]]) -> bool:
+    """Found clusters equal the expected ones, the pieces of a recording split by its agent
+    ("seg", "seg#1") counting as that recording when they all ended up in one cluster."""
+    recordings = [sorted({_base(s) for s in c}) for c in found]
+    bases = [b for c in recordings for b in c]
+    return len(bases) == len(set(bases)) and sorted(recordings) == sorted(sorted(c) for c in expected)
+
+
 def evaluate_outputs(outputs: MergeOutputs, gt: Any) -> dict[str, Any]:
     """Overlaps, clusters, wrong merges and ATE before/after merging, against ground truth."""
     segments = [s for s in outputs.segments if _base(s) in gt.segments]
@@ -44,7 +53,7 @@ def evaluate_outputs(outputs: MergeOutputs, gt: Any) -> dict[str, Any]:
     result: dict[str, Any] = {"overlaps": overlap_precision_recall(found, gt.overlaps)}
     expected = expected_clusters(sorted(gt.segments), gt.overlaps)
     result["clusters_expected"] = expected
-    result["clusters_match"] = sorted(sorted(c) for c in outputs.clusters) == expected
+    result["clusters_match"] = clusters_match(outputs.clusters, expected)
     result["segments_split"] = sorted(s for s in outputs.segments if "#" in s)
 
     poses_map: dict[str, np.ndarray] = {}
