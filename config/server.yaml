@@ -68,3 +68,4 @@
     consistency_tolerance_m: 3.0
     max_consistency_rounds: 3
     ambiguity_ratio: 1.0
+    max_factors_per_overlap: 10

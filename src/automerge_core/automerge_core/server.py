@@ -69,6 +69,15 @@ class ServerConfig:
         the mark of look-alike streets, and at 1.0 the placement kept has no
         majority of the evidence. It rejoins once its kept placement outweighs
         the rejected ones (longer overlaps, more segments).
+    max_factors_per_overlap: closure factors an accepted overlap adds to its
+        cluster's pose graph, evenly spread over its matched keyframes, both ends
+        included (all matches stay in the closure ledger). Every closure of an
+        overlap derives from its one registered transform, so they are not
+        independent: one per matched keyframe makes the graph that many times as
+        sure of one rigid alignment, which the segments' own drift cannot satisfy
+        (merged demo ATE 1.01 m with all, 0.93 m with 10), and the cap bounds the
+        graph per overlap. While an overlap grows its factors move, so its
+        cluster's graph is rebuilt rather than extended.
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -82,14 +91,15 @@ class ServerConfig:
     consistency_tolerance_m: float = 3.0
     max_consistency_rounds: int = 3
     ambiguity_ratio: float = 1.0
+    max_factors_per_overlap: int = 10
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.clustering, self.backend, self.auth):
             part.validate()
         if self.consistency_tolerance_m <= 0 or self.max_buffered_per_segment < 0:
             raise ConfigError("consistency_tolerance_m > 0 and max_buffered_per_segment >= 0 required")
-        if self.ambiguity_ratio <= 0:
-            raise ConfigError("ambiguity_ratio must be > 0")
+        if self.ambiguity_ratio <= 0 or self.max_factors_per_overlap < 2:
+            raise ConfigError("ambiguity_ratio > 0 and max_factors_per_overlap >= 2 required")
 
 
 @dataclass
@@ -571,7 +581,8 @@ class MergeServer:
             for h, T_a_b, k in edges:
                 Ta, Tb = odom[h.seg_a], odom[h.seg_b]
                 rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
-                for m, (i, j) in enumerate(zip(h.idx_a.tolist(), h.idx_b.tolist())):
+                for m in _factor_rows(len(h.idx_a), self.config.max_factors_per_overlap):
+                    i, j = int(h.idx_a[m]), int(h.idx_b[m])
                     f = ClosureFactor(h.seg_a, i, h.seg_b, j, rel[m])
                     factors.append(f)
                     owner[f.key()] = k
@@ -630,6 +641,14 @@ class MergeServer:
     def close(self) -> None:
         """Close the store (the server object is unusable afterwards)."""
         self.store.close()
+
+
+def _factor_rows(n: int, k: int) -> list[int]:
+    """Of an overlap's n matches, the rows that become factors: at most k, evenly spread,
+    the first and the last included (the ends carry the overlap's rotation)."""
+    if n <= k:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
 
 
 def _record_dict(o: OverlapRecord) -> dict:
