@@ -33,6 +33,7 @@
       ground_max_tilt_deg: 10.0
     keyframe:
       spacing_m: 5.0
+      travel_chord_m: 5.0
     submap:
       radius_m: 50.0
       voxel_m: 0.5

@@ -68,7 +68,7 @@ class DescriptorConfig:
 
     model: registry name for automerge_core.descriptor.get_descriptor. The default,
         "bev_spectrum", finds reverse and other-lane traversals that Scan Context
-        and the shipped fused network miss (docs/descriptors.md has the figures).
+        and the shipped fused network miss (README, Results).
     """
 
     model: str = "bev_spectrum"

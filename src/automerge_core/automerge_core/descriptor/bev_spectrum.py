@@ -4,7 +4,8 @@ A robot that drives a street in the other lane, or the other way, sees the same
 buildings from an origin a few metres to the side. Scan Context bins the cloud
 in rings around that origin, so a 4 m lateral offset moves every nearby facade
 into another ring: on the simulated demo city its top-1 retrieval across
-segments drops from 0.94 (same direction) to 0.05 (reverse, opposite lane).
+segments drops from 0.96 (same direction) to 0.06 (reverse, opposite lane;
+bench/bench_place_lanes.py).
 
 This descriptor is built so that the offset does not matter:
 
