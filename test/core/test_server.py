@@ -229,6 +229,31 @@ def test_a_segment_whose_registrations_disagree_is_held_out(offline, monkeypatch
     assert placement_error_m(segs, "B", "C", r.T_map_odom["C"]) < 0.5
 
 
+def test_an_overlap_adds_at_most_max_factors_per_overlap_to_the_graph(offline, monkeypatch):
+    """Spread over the overlap, both ends included; the ledger keeps every match."""
+    segs, ref = offline
+    seen: list[list] = []
+    real = server_mod.PoseGraphBackend.solve
+
+    def spy(self, anchor, odom, closures, init):
+        seen.append(list(closures))
+        return real(self, anchor, odom, closures, init)
+
+    monkeypatch.setattr(server_mod.PoseGraphBackend, "solve", spy)
+    cap = 4
+    r = _run(_all_keyframes(segs), config=ServerConfig(max_factors_per_overlap=cap))
+    factors = seen[-1]
+    for o in r.overlaps:
+        matches = [(c.idx_a, c.idx_b) for c in r.closures
+                   if (c.seg_a, c.seg_b) == (o.seg_a, o.seg_b) and c.accepted]
+        used = [(f.idx_a, f.idx_b) for f in factors if (f.seg_a, f.seg_b) == (o.seg_a, o.seg_b)]
+        assert len(matches) > cap and len(used) == cap
+        assert set(used) <= set(matches) and {min(matches), max(matches)} <= set(used)
+    assert r.clusters == ref.clusters
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+
+
 def test_config_file_mirrors_the_defaults():
     cfg = load_yaml(ServerConfig, ROOT / "config" / "server.yaml")
     assert cfg == ServerConfig()
