@@ -177,20 +177,25 @@ def test_bad_input_is_rejected_and_counted():
     assert r.clusters == [["A"], ["A#1"]] and r.stats["rejected_bad_geometry"] == 1
 
 
+def _corrupt_registration(monkeypatch, pair: tuple[str, str]) -> None:
+    """The registration of ``pair``'s overlaps passes with a transform 10 m off."""
+    real = server_mod.MergeServer._verify
+
+    def corrupted(self, h):
+        reg, T_rough, pairs = real(self, h)
+        if reg is not None and (h.seg_a, h.seg_b) == pair:
+            reg = dict(reg, T_a_b=(make_T(None, [10.0, 0.0, 0.0]) @ np.asarray(reg["T_a_b"])).tolist())
+        return reg, T_rough, pairs
+
+    monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
+
+
 def test_a_contradicted_overlap_is_undone(offline, monkeypatch):
     """A wrong transform (10 m off) that passed registration on the weakest of the A-B-C
     overlaps: the cycle exposes it, the overlap is dropped and the placement stays right."""
     segs, ref = offline
     wrong = min(ref.weights, key=ref.weights.get)
-    real = server_mod.MergeServer._verify
-
-    def corrupted(self, h):
-        reg, T_rough, pairs = real(self, h)
-        if reg is not None and (h.seg_a, h.seg_b) == wrong:
-            reg = dict(reg, T_a_b=(make_T(None, [10.0, 0.0, 0.0]) @ np.asarray(reg["T_a_b"])).tolist())
-        return reg, T_rough, pairs
-
-    monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
+    _corrupt_registration(monkeypatch, wrong)
     r = _run(_all_keyframes(segs))
     status = {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
     assert status == {p: ("contradicted" if p == wrong else "accepted") for p in ref.weights}
@@ -207,15 +212,7 @@ def test_a_segment_whose_registrations_disagree_is_held_out(offline, monkeypatch
     segs, ref = offline
     wrong = min(ref.weights, key=ref.weights.get)
     assert wrong == ("A", "B")
-    real = server_mod.MergeServer._verify
-
-    def corrupted(self, h):
-        reg, T_rough, pairs = real(self, h)
-        if reg is not None and (h.seg_a, h.seg_b) == wrong:
-            reg = dict(reg, T_a_b=(make_T(None, [10.0, 0.0, 0.0]) @ np.asarray(reg["T_a_b"])).tolist())
-        return reg, T_rough, pairs
-
-    monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
+    _corrupt_registration(monkeypatch, wrong)
     ratio_a = ref.weights[wrong] / ref.weights[("A", "C")]  # rejected / kept weight of A
     ratio_b = ref.weights[wrong] / ref.weights[("B", "C")]  # ... and of B (lower)
     assert ratio_b < ratio_a < 1.0  # the default (1.0) keeps both: the test above
