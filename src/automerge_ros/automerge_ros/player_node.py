@@ -17,6 +17,7 @@ from pathlib import Path
 
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 
@@ -41,6 +42,10 @@ class BagPlayer(Node):
         # Wait (up to this long) until every topic has a subscriber: volatile messages
         # published before discovery completes are lost. 0: do not wait.
         self.wait_for_subscribers_s = float(self.declare_parameter("wait_for_subscribers_s", 15.0).value)
+        # At the end, wait (up to this long) until every reliable reader acknowledged every
+        # message: a reader that needed repairs (Fast DDS re-sends after heartbeats, seconds
+        # apart) would otherwise lose the tail of the bag when the player exits.
+        self.drain_timeout_s = float(self.declare_parameter("drain_timeout_s", 60.0).value)
         if not self.bag.is_dir():
             raise SystemExit(f"automerge_player: bag directory {str(self.bag)!r} not found (-p bag:=DIR)")
         self._pubs: dict[str, Publisher] = {}
@@ -103,8 +108,17 @@ class BagPlayer(Node):
             self._publish(pub, bytes(raw))
             count += 1
         self.get_logger().info(f"played {count} messages from {self.bag}")
-        time.sleep(0.5)  # let the last reliable messages drain
+        self._drain()
         return 0
+
+    def _drain(self) -> None:
+        """Wait until every reliable reader has every message (best-effort readers do not ack)."""
+        deadline = time.monotonic() + self.drain_timeout_s
+        for pub in (p for p in self._pubs.values() if p is not None):
+            left = max(0.0, deadline - time.monotonic())
+            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
+                self.get_logger().warn(f"{pub.topic_name}: not every reader acknowledged "
+                                       f"the bag within {self.drain_timeout_s:.0f} s")
 
 
 def main(args: list[str] | None = None) -> int:
