@@ -287,7 +287,9 @@ class PairMatcher:
             Sr = sequence_costs(D[:, ::-1], L)[:, ::-1]
             self.state["reverse"].merge_block(Sr, r_lo, c0)
             self.cost_sum += float(Sf.sum(dtype=np.float64)) + float(Sr.sum(dtype=np.float64))
-            self.cost_sq_sum += float(np.square(Sf, dtype=np.float64).sum() + np.square(Sr, dtype=np.float64).sum())
+            # float64 accumulation without a float64 copy of the block (this is the hot loop)
+            self.cost_sq_sum += float(np.einsum("ij,ij->", Sf, Sf, dtype=np.float64)
+                                      + np.einsum("ij,ij->", Sr, Sr, dtype=np.float64))
             self.cost_count += 2 * Sf.size
 
     def grow(self, desc_a: np.ndarray, desc_b: np.ndarray) -> bool:
