@@ -69,3 +69,4 @@
     max_consistency_rounds: 3
     ambiguity_ratio: 1.0
     max_factors_per_overlap: 10
+    max_graph_overlaps_per_segment: 8

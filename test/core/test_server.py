@@ -190,6 +190,19 @@ def _corrupt_registration(monkeypatch, pair: tuple[str, str]) -> None:
     monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
 
 
+def _spy_on_graphs(monkeypatch) -> list[list]:
+    """The closure factors of every pose-graph solve, in call order."""
+    seen: list[list] = []
+    real = server_mod.PoseGraphBackend.solve
+
+    def spy(self, anchor, odom, closures, init):
+        seen.append(list(closures))
+        return real(self, anchor, odom, closures, init)
+
+    monkeypatch.setattr(server_mod.PoseGraphBackend, "solve", spy)
+    return seen
+
+
 def test_a_contradicted_overlap_is_undone(offline, monkeypatch):
     """A wrong transform (10 m off) that passed registration on the weakest of the A-B-C
     overlaps: the cycle exposes it, the overlap is dropped and the placement stays right."""
@@ -229,14 +242,7 @@ def test_a_segment_whose_registrations_disagree_is_held_out(offline, monkeypatch
 def test_an_overlap_adds_at_most_max_factors_per_overlap_to_the_graph(offline, monkeypatch):
     """Spread over the overlap, both ends included; the ledger keeps every match."""
     segs, ref = offline
-    seen: list[list] = []
-    real = server_mod.PoseGraphBackend.solve
-
-    def spy(self, anchor, odom, closures, init):
-        seen.append(list(closures))
-        return real(self, anchor, odom, closures, init)
-
-    monkeypatch.setattr(server_mod.PoseGraphBackend, "solve", spy)
+    seen = _spy_on_graphs(monkeypatch)
     cap = 4
     r = _run(_all_keyframes(segs), config=ServerConfig(max_factors_per_overlap=cap))
     factors = seen[-1]
@@ -247,6 +253,26 @@ def test_an_overlap_adds_at_most_max_factors_per_overlap_to_the_graph(offline, m
         assert len(matches) > cap and len(used) == cap
         assert set(used) <= set(matches) and {min(matches), max(matches)} <= set(used)
     assert r.clusters == ref.clusters
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+
+
+@pytest.mark.parametrize("corrupt", [False, True])
+def test_overlaps_left_out_of_the_graph_are_still_checked(offline, monkeypatch, corrupt):
+    """One graph overlap per segment: A-B (the weakest, outside the spanning tree) gets no
+    factor, stays accepted when it agrees with the graph and is contradicted when it is
+    10 m off."""
+    segs, ref = offline
+    wrong = min(ref.weights, key=ref.weights.get)
+    if corrupt:
+        _corrupt_registration(monkeypatch, wrong)
+    seen = _spy_on_graphs(monkeypatch)
+    r = _run(_all_keyframes(segs), config=ServerConfig(max_graph_overlaps_per_segment=1))
+    in_graph = {(f.seg_a, f.seg_b) for f in seen[-1]}
+    assert in_graph == set(ref.weights) - {wrong}
+    status = {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
+    assert status[wrong] == ("contradicted" if corrupt else "accepted")
+    assert r.clusters == [["A", "B", "C"], ["D"]]
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
 

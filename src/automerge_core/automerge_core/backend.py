@@ -26,7 +26,7 @@ from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T, make_T
 
 __all__ = ["BackendConfig", "ClosureFactor", "ClusterSolution", "PoseGraphBackend",
-           "fit_T_map_odom"]
+           "closure_residual_m", "fit_T_map_odom"]
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +89,12 @@ class ClusterSolution:
     T_map_odom: dict[str, np.ndarray]
     poses: dict[str, np.ndarray]
     residuals_m: dict[tuple[str, int, str, int], float] = field(default_factory=dict)
+
+
+def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor) -> float:
+    """Translation [m] by which the poses (T_map_keyframe per segment) miss a closure."""
+    pred = inv_T(poses[c.seg_a][c.idx_a]) @ poses[c.seg_b][c.idx_b]
+    return float(np.linalg.norm((inv_T(c.T_a_b) @ pred)[:3, 3]))
 
 
 def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
@@ -250,8 +256,5 @@ class PoseGraphBackend:
             X = allT[np.searchsorted(keys, want)]
             poses[s] = X
             T_map_odom[s] = fit_T_map_odom(T, X)
-        res: dict[tuple[str, int, str, int], float] = {}
-        for c in closures:
-            pred = inv_T(poses[c.seg_a][c.idx_a]) @ poses[c.seg_b][c.idx_b]
-            res[c.key()] = float(np.linalg.norm((inv_T(c.T_a_b) @ pred)[:3, 3]))
+        res = {c.key(): closure_residual_m(poses, c) for c in closures}
         return ClusterSolution(T_map_odom, poses, res)

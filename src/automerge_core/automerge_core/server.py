@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.auth import AuthConfig
-from automerge_core.backend import BackendConfig, ClosureFactor, PoseGraphBackend
+from automerge_core.backend import BackendConfig, ClosureFactor, PoseGraphBackend, closure_residual_m
 from automerge_core.clustering import ClusteringConfig, overlap_weight, spectral_clusters
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T
@@ -78,6 +78,14 @@ class ServerConfig:
         (merged demo ATE 1.01 m with all, 0.93 m with 10), and the cap bounds the
         graph per overlap. While an overlap grows its factors move, so its
         cluster's graph is rebuilt rather than extended.
+    max_graph_overlaps_per_segment: a segment's heaviest accepted overlaps that
+        enter its cluster's pose graph, at most this many of its own choosing (plus
+        those its neighbours choose and the spanning tree's), so the graph has at
+        most this many overlaps per segment. Where many passes cover the same
+        streets every segment overlaps every other one; all of them in the graph
+        made it dense (iSAM2's memory and time grew with the square of the
+        segments) while adding no independent evidence. Overlaps left out of the
+        graph are still checked against the optimized poses (consistency).
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -92,6 +100,7 @@ class ServerConfig:
     max_consistency_rounds: int = 3
     ambiguity_ratio: float = 1.0
     max_factors_per_overlap: int = 10
+    max_graph_overlaps_per_segment: int = 8
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.clustering, self.backend, self.auth):
@@ -100,6 +109,8 @@ class ServerConfig:
             raise ConfigError("consistency_tolerance_m > 0 and max_buffered_per_segment >= 0 required")
         if self.ambiguity_ratio <= 0 or self.max_factors_per_overlap < 2:
             raise ConfigError("ambiguity_ratio > 0 and max_factors_per_overlap >= 2 required")
+        if self.max_graph_overlaps_per_segment < 1:
+            raise ConfigError("max_graph_overlaps_per_segment >= 1 required")
 
 
 @dataclass
@@ -574,24 +585,31 @@ class MergeServer:
                 continue
             anchors.add(anchor)
             edges = [(overlaps[k][0], np.asarray(overlaps[k][1]["T_a_b"]), k) for k in per_cluster[c]]
-            init = _spanning_tree(anchor, members, edges, self.config.clustering)
+            init, tree = _spanning_tree(anchor, members, edges, self.config.clustering)
+            in_graph = _graph_edges(edges, tree, self.config.max_graph_overlaps_per_segment,
+                                    self.config.clustering)
             odom = {s: self._segments[s].T[: self._segments[s].n] for s in members}
             factors: list[ClosureFactor] = []
             owner: dict[tuple, int] = {}
+            left_out: list[tuple[int, list[ClosureFactor]]] = []
             for h, T_a_b, k in edges:
                 Ta, Tb = odom[h.seg_a], odom[h.seg_b]
                 rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
-                for m in _factor_rows(len(h.idx_a), self.config.max_factors_per_overlap):
-                    i, j = int(h.idx_a[m]), int(h.idx_b[m])
-                    f = ClosureFactor(h.seg_a, i, h.seg_b, j, rel[m])
-                    factors.append(f)
-                    owner[f.key()] = k
+                mine = [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
+                        for m in _factor_rows(len(h.idx_a), self.config.max_factors_per_overlap)]
+                if k not in in_graph:
+                    left_out.append((k, mine))
+                    continue
+                factors += mine
+                owner.update((f.key(), k) for f in mine)
             sol = self.backend.solve(anchor, odom, factors, init)
             T_map_odom.update(sol.T_map_odom)
             poses.update(sol.poses)
             by_overlap: dict[int, list[float]] = {}
             for key, r in sol.residuals_m.items():
                 by_overlap.setdefault(owner[key], []).append(r)
+            for k, mine in left_out:  # judged by the poses the graph settled on
+                by_overlap[k] = [closure_residual_m(sol.poses, f) for f in mine]
             for k, rs in by_overlap.items():
                 residuals[k] = float(np.median(rs))
         self.backend.keep_only(anchors)
@@ -657,21 +675,39 @@ def _record_dict(o: OverlapRecord) -> dict:
             "T_a_b": np.asarray(o.T_a_b).tolist()}
 
 
-def _spanning_tree(anchor: str, members: list[str], edges, ccfg: ClusteringConfig) -> dict[str, np.ndarray]:
-    """Initial T_map_odom per member: maximum-weight spanning tree from the anchor."""
+def _graph_edges(edges, tree: set[int], per_segment: int, ccfg: ClusteringConfig) -> set[int]:
+    """Overlap indices for the pose graph: the spanning tree's, and each segment's
+    ``per_segment`` heaviest (at most per_segment * segments beyond the tree)."""
+    ranked: dict[str, list[tuple[float, int]]] = {}
+    for h, _, k in edges:
+        w = overlap_weight(h.length_m, h.feature_distance, ccfg)
+        for seg in (h.seg_a, h.seg_b):
+            ranked.setdefault(seg, []).append((-w, k))
+    keep = set(tree)
+    for lst in ranked.values():
+        keep.update(k for _, k in sorted(lst)[:per_segment])
+    return keep
+
+
+def _spanning_tree(anchor: str, members: list[str], edges,
+                   ccfg: ClusteringConfig) -> tuple[dict[str, np.ndarray], set[int]]:
+    """Initial T_map_odom per member from the anchor along the maximum-weight spanning
+    tree, and the tree's overlap indices."""
     T = {anchor: np.eye(4)}
+    used: set[int] = set()
     ranked = sorted(edges, key=lambda e: (-overlap_weight(e[0].length_m, e[0].feature_distance, ccfg),
                                           e[0].seg_a, e[0].seg_b, e[0].direction))
     changed = True
     while changed and len(T) < len(members):
         changed = False
-        for h, T_a_b, _ in ranked:
+        for h, T_a_b, k in ranked:
             if h.seg_a in T and h.seg_b not in T:
                 T[h.seg_b] = T[h.seg_a] @ T_a_b
-                changed = True
-                break
-            if h.seg_b in T and h.seg_a not in T:
+            elif h.seg_b in T and h.seg_a not in T:
                 T[h.seg_a] = T[h.seg_b] @ inv_T(T_a_b)
-                changed = True
-                break
-    return T
+            else:
+                continue
+            used.add(k)
+            changed = True
+            break
+    return T, used
