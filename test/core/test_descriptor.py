@@ -12,6 +12,7 @@ from automerge_core.descriptor import (
 )
 from automerge_core.descriptor.scancontext import ScanContext, distance, distances
 from automerge_core.errors import ConfigError
+from automerge_core.geometry import rot_z
 from descriptor_synth import rotate, synthetic_set, town
 
 
@@ -101,6 +102,7 @@ from automerge_core.descriptor.network import (  # noqa: E402
     NetVLAD,
     NetworkConfig,
     NetworkDescriptor,
+    edge_yaw,
     preprocess_points,
     save_model,
 )
@@ -166,7 +168,33 @@ def test_point_preprocessing_box_ground_and_count() -> None:
     assert np.abs(x[:, :2]).max() <= 1.0  # the box is cut in the canonical frame
     assert not np.any(np.all(np.isclose(x, [2.5, 0.0, x[0, 2]]), axis=1))
     assert x[:, 2].min() > 0.0  # ground removed
-    np.testing.assert_allclose(x[cfg.num_points // 2 :, :2], -x[: cfg.num_points // 2, :2])
+    n = cfg.num_points // 4
+    for k in range(1, 4):  # copies turned by k * 90 deg
+        turned = x[:n, :2] @ rot_z(k * np.pi / 2)[:2, :2].T
+        np.testing.assert_allclose(x[k * n : (k + 1) * n, :2], turned, atol=1e-6)
+
+
+def test_edge_yaw_turns_with_the_cloud_and_holds_under_another_crop() -> None:
+    """A street grid: the orientation (mod 90 deg) turns with the points, exactly; a crop
+    3.6 m off (the other lane) moves it by a few degrees at most."""
+    rng = np.random.default_rng(0)
+    walls = []
+    for k in range(-4, 5):  # long streets along x, short cross streets along y
+        walls.append(np.column_stack([rng.uniform(-60, 60, 600), np.full(600, 12.0 * k)]))
+        walls.append(np.column_stack([np.full(100, 30.0 * k), rng.uniform(-50, 50, 100)]))
+    xy = np.concatenate(walls)
+    xy += rng.normal(0, 0.05, xy.shape)
+
+    def wrap(deg: float, period: float) -> float:
+        return abs((deg + period / 2) % period - period / 2)
+
+    ref = np.rad2deg(edge_yaw(xy[np.hypot(*xy.T) < 40]))
+    for yaw_deg in (20.0, 65.0, -37.0):
+        turned = xy @ rot_z(np.deg2rad(yaw_deg))[:2, :2].T
+        est = np.rad2deg(edge_yaw(turned[np.hypot(*turned.T) < 40]))
+        assert wrap(est - ref - yaw_deg, 90.0) < 1e-3
+        shifted = turned[np.hypot(*(turned + (3, -2)).T) < 40] + (3, -2)
+        assert wrap(np.rad2deg(edge_yaw(shifted)) - ref - yaw_deg, 90.0) < 5.0
 
 
 def test_netvlad_permutation_invariant_and_normalized() -> None:
@@ -228,10 +256,24 @@ def test_shipped_fused_model_recognizes_held_out_places() -> None:
     assert d.name == "fused" and d.dim == 256
     data = simulate_submaps("tiny", 5, "hdl64", SubmapConfig(scan_stride=8), progress=False)
     cfg = EvalConfig(yaws_deg=(0.0, 180.0), translations_m=(2.0,), max_queries=60)
-    res = evaluate_submaps(data, make_embedders(["fused"]), cfg, progress=False)
-    fused = res["descriptors"]["fused"]
+    res = evaluate_submaps(data, make_embedders(["fused", "scancontext"]), cfg, progress=False)
+    fused, sc = res["descriptors"]["fused"], res["descriptors"]["scancontext"]
     # chance: about (positives per query) / (keyframes of the other segments) ~ 5 %;
-    # the shipped model reaches ~0.45 here (a sensor it was not trained on)
+    # the shipped model reaches 0.97 / 0.94 here (a sensor it was not trained on),
+    # Scan Context 0.68 / 0.71
     assert res["dataset"]["queries_with_positive"] >= 20
-    assert fused["recall_at_1_by_yaw"]["0.0"] >= 0.3
-    assert fused["recall_at_1_by_yaw"]["180.0"] >= 0.3
+    for yaw in ("0.0", "180.0"):
+        assert fused["recall_at_1_by_yaw"][yaw] >= 0.8
+        assert fused["recall_at_1_by_yaw"][yaw] >= sc["recall_at_1_by_yaw"][yaw]
+
+
+def test_network_model_id_names_the_weights(random_weights, tmp_path) -> None:
+    """Messages carry name@digest: two trainings of "fused" are never compared."""
+    a = get_descriptor("fused", weights=random_weights)
+    assert a.model_id.startswith("fused@") and a.model_id == get_descriptor("fused", weights=random_weights).model_id
+    assert get_descriptor("point", weights=random_weights).model_id.startswith("point@")
+    torch.manual_seed(1)
+    other = tmp_path / "other.pt"
+    save_model(other, FusionNet(NetworkConfig()))
+    assert get_descriptor("fused", weights=other).model_id != a.model_id
+    assert get_descriptor("scancontext").model_id == "scancontext"

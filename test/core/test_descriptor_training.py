@@ -25,8 +25,10 @@ SMALL = NetworkConfig(num_points=512, point_mlp=(16, 32), point_clusters=8, proj
 
 
 def small_config(**kw) -> TrainConfig:
+    # no field-of-view augmentation: on these small synthetic towns it is most of what
+    # 30 steps would have to learn (it has its own test)
     base = dict(steps=30, batch_tuples=3, num_neg=4, variants=2, lr=3e-3, hard_refresh_steps=0,
-                checkpoint_every=5, threads=1, network=SMALL)
+                checkpoint_every=5, threads=1, network=SMALL, augment_upper_fov_prob=0.0)
     base.update(kw)
     return TrainConfig(**base)
 
@@ -39,7 +41,7 @@ def data():
 def _fixed_loss(model: FusionNet, data, cfg: TrainConfig) -> float:
     """Fused-output loss of 24 fixed tuples on fixed inputs."""
     rng = np.random.default_rng(123)
-    miner = TupleMiner(data.positions, np.zeros(len(data), dtype=int), cfg)
+    miner = TupleMiner(data.positions, np.zeros(len(data), dtype=int), cfg, data.segment)
     pts, img = precompute_inputs(data, cfg.network, 1, 0.0, np.random.default_rng(5), progress=False)
     tuples = [miner.sample(rng) for _ in range(24)]
     idx = np.concatenate([[a, *p, *n, o] for a, p, n, o in tuples])
@@ -76,3 +78,34 @@ def test_resume_continues_from_checkpoint(data, tmp_path) -> None:
     # resuming a finished run does nothing
     again = train([data], cfg, tmp_path / "part", resume=True, progress=False)
     assert again["step"] == 10 and again["history"] == rest["history"]
+
+
+def test_miner_draws_a_positive_from_another_segment_where_there_is_one(data) -> None:
+    cfg = small_config(num_pos=2)
+    miner = TupleMiner(data.positions, np.zeros(len(data), dtype=int), cfg, data.segment)
+    assert len(miner.cross_anchors) > 0  # the east and west passes overlap
+    rng = np.random.default_rng(0)
+    cross_drawn = 0
+    for _ in range(200):
+        a, pos, neg, other = miner.sample(rng)
+        d = np.linalg.norm(data.positions[pos] - data.positions[a], axis=1)
+        assert (d <= cfg.pos_radius_m).all() and a not in pos
+        assert (np.linalg.norm(data.positions[neg] - data.positions[a], axis=1) > cfg.neg_radius_m).all()
+        if len(miner.cross[a]):
+            assert data.segment[pos[0]] != data.segment[a]
+            cross_drawn += 1
+    assert cross_drawn >= 80  # half the anchors are drawn among those with such positives
+
+
+def test_upper_fov_augmentation_removes_what_a_narrow_sensor_misses(data) -> None:
+    """With the augmentation on every crop, nothing lies above the drawn elevation."""
+    cfg = SMALL
+    full_pts, full = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False)
+    _, cut = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False,
+                               upper_fov_prob=1.0, upper_fov_deg=(2.0, 2.0))
+    span = cfg.proj_elevation_max_deg - cfg.proj_elevation_min_deg
+    first_row_above = int(np.ceil((2.0 - cfg.proj_elevation_min_deg) / span * cfg.proj_rows))
+    occupied = full[:, 0, 2].astype(bool), cut[:, 0, 2].astype(bool)
+    assert occupied[0][:, first_row_above:].any()  # the synthetic towns rise above 2 deg
+    assert not occupied[1][:, first_row_above:].any()
+    assert occupied[1][:, : first_row_above - 1].sum() > 0.5 * occupied[0][:, : first_row_above - 1].sum()

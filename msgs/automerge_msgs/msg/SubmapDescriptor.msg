@@ -24,8 +24,9 @@ geometry_msgs/Pose t_odom_keyframe
 # Path length travelled in the segment from its first scan to this keyframe [m].
 float64 distance_m
 
-# Descriptor model name (e.g. "fused", "scancontext") and version; a server only
-# compares descriptors with equal model and dim.
+# Descriptor model: the registry name, and for a trained network also a digest of
+# its weights (e.g. "bev_spectrum", "fused@3f1c9a0b27de"); a server only compares
+# descriptors with equal model and dim.
 string model
 uint32 dim
 

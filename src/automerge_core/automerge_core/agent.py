@@ -421,7 +421,7 @@ class AgentPipeline:
                 T_odom_keyframe=pk.T_odom_keyframe.copy(),
                 distance_m=pk.distance_m,
                 descriptor=desc,
-                model=self.descriptor.name,
+                model=self.descriptor.model_id,
                 yaw_hint_rad=principal_yaw(submap),
                 submap=wire,
             )

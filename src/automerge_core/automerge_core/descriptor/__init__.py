@@ -7,9 +7,11 @@ Registry (**contract**, ARCHITECTURE.md)::
     v = d.compute(points)                # (N, 3) cloud in the keyframe frame
     assert v.dtype == np.float32 and v.shape == (d.dim,)   # unit L2 norm
 
-Every descriptor has ``.name`` (the model name carried in descriptor messages:
-vectors of different names are never compared) and ``.dim``. Compare vectors by
-cosine similarity (their dot product).
+Every descriptor has ``.name`` (its registry name), ``.model_id`` (what the
+descriptor messages carry, and the server only compares vectors of equal
+model_id and dim: the name, and for the networks also a digest of their weights,
+so that a fleet running two trainings of "fused" is told apart) and ``.dim``.
+Compare vectors by cosine similarity (their dot product).
 
 The network descriptors ("fused", "point", "projection") load the weights
 shipped in ``descriptor/weights/`` (one training run of the fused network with
@@ -52,6 +54,7 @@ class Descriptor(Protocol):
     """What every registry entry provides."""
 
     name: str
+    model_id: str
     dim: int
 
     def compute(self, points: np.ndarray) -> np.ndarray:

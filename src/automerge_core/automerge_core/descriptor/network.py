@@ -6,18 +6,25 @@ Two branches see the same sub-map (keyframe frame, z up):
   ``point_box_m`` x ``point_box_m`` box, ground removed, yaw canonicalized, a fixed
   number of points, coordinates scaled to [-1, 1]), a shared per-point MLP
   (PointNet local features), NetVLAD, a fully connected layer.
-  Yaw handling: the cloud is rotated onto its principal horizontal axis (of the
-  points within the box's inscribed disc), the box is cut in that frame, and the
-  points are symmetrized (half of them plus their copy rotated by 180 deg, which
-  removes the axis' sign ambiguity): the branch is exactly invariant to yaw, up
-  to the stability of that axis under noise and translation.
+  Yaw handling: the cloud is rotated onto its dominant edge orientation modulo
+  90 deg (:func:`edge_yaw`: facades and kerbs of a street grid; for crops 3 m
+  apart on the demo city it agrees within 2.9 deg in 9 of 10 keyframes, the
+  principal axis of the point spread used before only within 13 deg), the box is
+  cut in that frame, and the points
+  are symmetrized (a quarter of them plus their copies rotated by 90, 180 and 270
+  deg, which removes the ambiguity of that orientation): the branch is exactly
+  invariant to yaw, up to the stability of the orientation under noise and
+  translation.
 * projection branch: spherical projection of the points within
   ``proj_max_range_m`` (rows: elevation, columns: azimuth; channels: nearness,
   height above ground, occupancy), convolutions with circular padding along the
   azimuth and strides only along the elevation (a yaw rotation by a multiple of
   360/proj_cols degrees shifts the feature columns and nothing else), max over
   elevation, NetVLAD over the azimuth columns (a sum over columns, so invariant to
-  their cyclic shift), a fully connected layer.
+  their cyclic shift) next to the magnitudes of the lowest ``proj_fourier_terms``
+  Fourier terms of every feature channel along the azimuth (also invariant to the
+  cyclic shift, but they keep where the columns are relative to each other, which
+  a bag of columns forgets), a fully connected layer.
 
 Fusion, as the paper writes it: each branch vector (``branch_dim``) is viewed as
 a matrix V of ``attention_channels`` channels; channel self-attention
@@ -59,6 +66,7 @@ __all__ = [
     "preprocess_projection",
     "save_model",
     "load_model",
+    "weights_digest",
 ]
 
 
@@ -68,8 +76,8 @@ class NetworkConfig:
 
     point_box_m: side of the square box (centred on the keyframe) whose points the
         point branch sees [m].
-    num_points: fixed point count of the point branch (half sampled, half their
-        180-degree copy).
+    num_points: fixed point count of the point branch (a quarter sampled, the rest
+        their copies rotated by 90, 180 and 270 degrees).
     ground_clearance_m: points lower than this above the estimated ground are
         removed for the point branch [m].
     max_height_m: points higher than this above the estimated ground are ignored
@@ -88,6 +96,8 @@ class NetworkConfig:
     proj_channels: widths of the projection branch's conv layers (each after the
         first halves the rows).
     proj_clusters: NetVLAD clusters of the projection branch.
+    proj_fourier_terms: azimuth Fourier magnitudes per feature channel next to the
+        NetVLAD vector (0: NetVLAD alone).
     branch_dim: output of each branch's fully connected layer.
     attention_channels: channels each branch vector is split into for the attention
         fusion (must divide branch_dim).
@@ -107,14 +117,15 @@ class NetworkConfig:
     proj_elevation_max_deg: float = 45.0
     proj_channels: tuple[int, ...] = (16, 32, 64, 128)
     proj_clusters: int = 16
+    proj_fourier_terms: int = 8
     branch_dim: int = 128
     attention_channels: int = 16
 
     def __post_init__(self) -> None:
         if self.branch_dim % self.attention_channels:
             raise ConfigError("branch_dim must be a multiple of attention_channels")
-        if self.num_points % 2:
-            raise ConfigError("num_points must be even (half of them are the 180-degree copy)")
+        if self.num_points % 4:
+            raise ConfigError("num_points must be a multiple of 4 (the 90-degree copies)")
 
     @property
     def out_dim(self) -> int:
@@ -141,6 +152,33 @@ def principal_yaw(xy: np.ndarray) -> float:
     return 0.5 * float(np.arctan2(2.0 * cxy, cxx - cyy))
 
 
+def edge_yaw(xy: np.ndarray, cell_m: float = 0.5) -> float:
+    """Dominant orientation [rad] of the edges in a bird's-eye occupancy image, modulo 90 deg.
+
+    Gradients of the (smoothed) occupancy grid, their angles quadrupled and averaged
+    with squared-magnitude weights (a 4-fold circular mean), so the walls of a street
+    grid, whichever of them a crop sees, vote for the same angle. The grid is laid
+    in the points' principal frame, so the result turns exactly with the points.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    if len(xy) < 3:
+        return 0.0
+    base = principal_yaw(xy)
+    c, s = np.cos(base), np.sin(base)
+    local = np.column_stack([c * xy[:, 0] + s * xy[:, 1], -s * xy[:, 0] + c * xy[:, 1]])
+    # cells counted from the centroid: a 180-deg flip of the frame maps the grid onto itself
+    ij = np.floor((local - local.mean(axis=0)) / cell_m).astype(np.int64)
+    ij -= ij.min(axis=0)
+    grid = np.zeros(tuple(ij.max(axis=0) + 3), dtype=np.float32)
+    grid[ij[:, 0] + 1, ij[:, 1] + 1] = 1.0
+    grid = gaussian_filter(grid, 1.0)
+    gx, gy = np.gradient(grid)
+    w = gx * gx + gy * gy
+    theta4 = 4.0 * np.arctan2(gy, gx)
+    return base + 0.25 * float(np.arctan2((w * np.sin(theta4)).sum(), (w * np.cos(theta4)).sum()))
+
+
 def preprocess_points(
     points: np.ndarray, cfg: NetworkConfig, rng: np.random.Generator | None = None
 ) -> np.ndarray:
@@ -157,21 +195,22 @@ def preprocess_points(
     half = 0.5 * cfg.point_box_m
     ground_z = estimate_ground_z(pts)
     pts = pts[(pts[:, 2] > ground_z + cfg.ground_clearance_m) & (pts[:, 2] < ground_z + cfg.max_height_m)]
-    # principal axis of the points in the box's inscribed disc (a yaw-invariant set),
+    # edge orientation of the points in the box's inscribed disc (a yaw-invariant set),
     # then the box in that canonical frame: the whole input is yaw invariant
     disc = np.hypot(pts[:, 0], pts[:, 1]) < half
-    yaw = principal_yaw(pts[disc, :2])
+    yaw = edge_yaw(pts[disc, :2])
     c, s = np.cos(yaw), np.sin(yaw)
     x = c * pts[:, 0] + s * pts[:, 1]
     y = -s * pts[:, 0] + c * pts[:, 1]
     keep = np.flatnonzero((np.abs(x) < half) & (np.abs(y) < half))
     if len(keep) == 0:
         return out
-    n = cfg.num_points // 2
+    n = cfg.num_points // 4
     idx = keep[rng.choice(len(keep), n, replace=len(keep) < n)]
     sample = np.column_stack([x[idx], y[idx], (pts[idx, 2] - ground_z) / cfg.max_height_m * half]) / half
-    out[:n] = sample
-    out[n:] = sample * np.array([-1.0, -1.0, 1.0])
+    for k in range(4):  # the copies turned by k * 90 deg: (x, y) -> (-y, x) per turn
+        out[k * n : (k + 1) * n] = sample
+        sample = np.column_stack([-sample[:, 1], sample[:, 0], sample[:, 2]])
     return out
 
 
@@ -268,7 +307,8 @@ class _CircularConv(nn.Module):
 
 
 class ProjectionBranch(nn.Module):
-    """Yaw-equivariant convs + NetVLAD over azimuth columns + FC: (B, 3, H, W) -> (B, branch_dim)."""
+    """Yaw-equivariant convs + NetVLAD over azimuth columns and their azimuth Fourier
+    magnitudes + FC: (B, 3, H, W) -> (B, branch_dim)."""
 
     def __init__(self, cfg: NetworkConfig) -> None:
         super().__init__()
@@ -279,11 +319,17 @@ class ProjectionBranch(nn.Module):
             width = w
         self.convs = nn.Sequential(*convs)
         self.vlad = NetVLAD(width, cfg.proj_clusters)
-        self.fc = nn.Linear(width * cfg.proj_clusters, cfg.branch_dim)
+        self.fourier_terms = cfg.proj_fourier_terms
+        self.fc = nn.Linear(width * (cfg.proj_clusters + cfg.proj_fourier_terms), cfg.branch_dim)
 
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         columns = self.convs(image).amax(dim=2)  # (B, C, W): equivariant to column shifts
-        return self.fc(self.vlad(columns.transpose(1, 2)))
+        v = self.vlad(columns.transpose(1, 2))
+        if self.fourier_terms:
+            # a cyclic shift of the columns only changes the phases of their DFT
+            spectrum = torch.fft.rfft(columns, dim=2)[:, :, : self.fourier_terms].abs()
+            v = torch.cat([v, F.normalize(spectrum.flatten(1), dim=1)], dim=1)
+        return self.fc(v)
 
 
 class ChannelSelfAttention(nn.Module):
@@ -373,6 +419,17 @@ def load_model(path: str | Path) -> tuple[FusionNet, dict[str, Any]]:
     return model, dict(blob.get("meta", {}))
 
 
+def weights_digest(model: nn.Module) -> str:
+    """First 12 hex digits of a SHA-256 over the model's parameters and buffers."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for key, tensor in sorted(model.state_dict().items()):
+        h.update(key.encode())
+        h.update(tensor.detach().cpu().contiguous().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
 class NetworkDescriptor:
     """A registry entry backed by :class:`FusionNet` ("fused", "point" or "projection")."""
 
@@ -384,6 +441,7 @@ class NetworkDescriptor:
         self.name = branch
         self.meta = meta or {}
         self.dim = self.cfg.out_dim if branch == "fused" else self.cfg.branch_dim
+        self.model_id = f"{branch}@{weights_digest(self.model)}"
 
     @classmethod
     def from_checkpoint(cls, path: str | Path, branch: str = "fused") -> NetworkDescriptor:

@@ -70,6 +70,7 @@ class ScanContext:
     """The Scan Context descriptor; registry name ``"scancontext"``."""
 
     name = "scancontext"
+    model_id = "scancontext"
 
     def __init__(self, config: ScanContextConfig | None = None) -> None:
         self.config = config or ScanContextConfig()

@@ -1,7 +1,10 @@
 """Training of the fused network: lazy quadruplet loss on tuples mined from ground truth.
 
 Tuples (PointNetVLAD's lazy quadruplet): an anchor keyframe, ``num_pos``
-positives within ``pos_radius_m`` of it, ``num_neg`` negatives farther than
+positives within ``pos_radius_m`` of it (one of them, where there is one, from
+another segment: a pass in the other lane or direction, or another sensor's
+recording, which is what retrieval is for; neighbours on the anchor's own path
+are near copies of it), ``num_neg`` negatives farther than
 ``neg_radius_m`` (half of them the hardest under the current model, refreshed
 every ``hard_refresh_steps``, half random), and one "other" negative that is
 farther than ``neg_radius_m`` from the anchor and from every negative. With
@@ -61,6 +64,8 @@ class TrainConfig:
     pos_radius_m: keyframes closer than this are positives [m] (paper: 10).
     neg_radius_m: keyframes farther than this are negatives [m] (paper: 50).
     num_pos: positives per tuple.
+    cross_segment_positives: of them, this many from other segments where the
+        anchor has such positives (anchors that have them are drawn half the time).
     num_neg: negatives per tuple.
     margin_1: margin of the anchor-negative term.
     margin_2: margin of the other-negative term.
@@ -75,6 +80,12 @@ class TrainConfig:
     weight_decay: Adam weight decay.
     variants: precomputed augmented inputs per keyframe.
     augment_translation_m: horizontal offset of the augmented crops, at most [m].
+    augment_upper_fov_prob: share of the augmented crops that lose every point above
+        a random elevation (seen from the crop's origin) drawn from
+        ``augment_upper_fov_deg``: sensors differ most in their upper field of view
+        (+2 deg for an HDL-64 against +15 to +22 deg for a VLP-16 or an OS-128),
+        and a dense sub-map keeps that difference near the sensor.
+    augment_upper_fov_deg: range of that elevation [deg].
     hard_refresh_steps: steps between recomputations of the hard-negative bank
         (0: random negatives only).
     checkpoint_every: steps between checkpoints.
@@ -86,6 +97,7 @@ class TrainConfig:
     pos_radius_m: float = 10.0
     neg_radius_m: float = 50.0
     num_pos: int = 2
+    cross_segment_positives: int = 1
     num_neg: int = 6
     margin_1: float = 0.5
     margin_2: float = 0.2
@@ -95,9 +107,11 @@ class TrainConfig:
     max_minutes: float = 0.0
     lr: float = 1e-3
     weight_decay: float = 1e-5
-    variants: int = 3
-    augment_translation_m: float = 3.0
-    hard_refresh_steps: int = 200
+    variants: int = 4
+    augment_translation_m: float = 4.5
+    augment_upper_fov_prob: float = 0.5
+    augment_upper_fov_deg: tuple[float, float] = (1.0, 15.0)
+    hard_refresh_steps: int = 250
     checkpoint_every: int = 100
     seed: int = 0
     threads: int = 2
@@ -122,25 +136,36 @@ def lazy_quadruplet_loss(
 
 
 class TupleMiner:
-    """Draws (anchor, positives, negatives, other) index tuples from keyframe positions."""
+    """Draws (anchor, positives, negatives, other) index tuples from keyframe positions.
 
-    def __init__(self, positions: np.ndarray, world: np.ndarray, cfg: TrainConfig) -> None:
+    segment: (K,) id of each keyframe's segment (None: unknown, so no positive
+    counts as cross-segment).
+    """
+
+    def __init__(self, positions: np.ndarray, world: np.ndarray, cfg: TrainConfig,
+                 segment: np.ndarray | None = None) -> None:
         from scipy.spatial import cKDTree
 
         self.positions = positions
         self.world = world
         self.cfg = cfg
-        self.neighbours: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * len(positions)
-        self.near_neg: list[np.ndarray] = [np.zeros(0, dtype=np.int64)] * len(positions)
+        empty = np.zeros(0, dtype=np.int64)
+        self.neighbours: list[np.ndarray] = [empty] * len(positions)
+        self.cross: list[np.ndarray] = [empty] * len(positions)  # positives of other segments
+        self.near_neg: list[np.ndarray] = [empty] * len(positions)
         for w in np.unique(world):
             idx = np.flatnonzero(world == w)
             tree = cKDTree(positions[idx])
             pos = tree.query_ball_point(positions[idx], cfg.pos_radius_m)
             non_neg = tree.query_ball_point(positions[idx], cfg.neg_radius_m)
             for a, p, nn in zip(idx, pos, non_neg):
-                self.neighbours[a] = idx[np.setdiff1d(p, [np.flatnonzero(idx == a)[0]])]
+                nb = idx[np.asarray(p, dtype=np.int64)]
+                self.neighbours[a] = nb[nb != a]
+                if segment is not None:
+                    self.cross[a] = nb[segment[nb] != segment[a]]
                 self.near_neg[a] = idx[np.asarray(nn, dtype=np.int64)]
         self.anchors = np.array([i for i, n in enumerate(self.neighbours) if len(n) > 0], dtype=np.int64)
+        self.cross_anchors = np.array([i for i, c in enumerate(self.cross) if len(c) > 0], dtype=np.int64)
         if len(self.anchors) == 0:
             raise InputError("no keyframe has a positive within pos_radius_m: not enough data")
         self.hard: np.ndarray | None = None  # (K, H) hardest negatives per keyframe
@@ -151,9 +176,12 @@ class TupleMiner:
     def sample(self, rng: np.random.Generator) -> tuple[int, np.ndarray, np.ndarray, int]:
         cfg = self.cfg
         k = len(self.positions)
-        a = int(rng.choice(self.anchors))
-        nb = self.neighbours[a]
-        pos = rng.choice(nb, cfg.num_pos, replace=len(nb) < cfg.num_pos)
+        use_cross = cfg.cross_segment_positives > 0 and len(self.cross_anchors) > 0 and rng.uniform() < 0.5
+        a = int(rng.choice(self.cross_anchors if use_cross else self.anchors))
+        nb, cross = self.neighbours[a], self.cross[a]
+        n_cross = min(cfg.cross_segment_positives, cfg.num_pos) if len(cross) else 0
+        pos = np.concatenate([rng.choice(cross, n_cross, replace=len(cross) < n_cross),
+                              rng.choice(nb, cfg.num_pos - n_cross, replace=len(nb) < cfg.num_pos - n_cross)])
         negs: list[int] = []
         if self.hard is not None:
             hard = [int(j) for j in self.hard[a] if self.is_negative(a, np.array([j]))[0]]
@@ -173,9 +201,11 @@ class TupleMiner:
 
 def precompute_inputs(
     data: SubmapSet, net_cfg: NetworkConfig, variants: int, translation_m: float,
-    rng: np.random.Generator, progress: bool = True,
+    rng: np.random.Generator, progress: bool = True, *,
+    upper_fov_prob: float = 0.0, upper_fov_deg: tuple[float, float] = (1.0, 15.0),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """(K, V, num_points, 3) float16 point inputs and (K, V, 3, H, W) float16 images."""
+    """(K, V, num_points, 3) float16 point inputs and (K, V, 3, H, W) float16 images
+    (augmentations: see TrainConfig)."""
     k = len(data)
     pts = np.zeros((k, variants, net_cfg.num_points, 3), dtype=np.float16)
     img = np.zeros((k, variants, 3, net_cfg.proj_rows, net_cfg.proj_cols), dtype=np.float16)
@@ -190,6 +220,9 @@ def precompute_inputs(
             r, phi = translation_m * np.sqrt(rng.uniform()), rng.uniform(-np.pi, np.pi)
             T = make_T(rot_z(yaw)[:3, :3], [r * np.cos(phi), r * np.sin(phi), 0.0])
             cloud = data.cloud(i, T)
+            if rng.uniform() < upper_fov_prob:
+                top = np.tan(np.deg2rad(rng.uniform(*upper_fov_deg)))
+                cloud = cloud[cloud[:, 2] <= top * np.hypot(cloud[:, 0], cloud[:, 1])]
             pts[i, v] = preprocess_points(cloud, net_cfg, rng)
             img[i, v] = preprocess_projection(cloud, net_cfg)
     return pts, img
@@ -237,9 +270,13 @@ def train(
     world_id = {w: i for i, w in enumerate(dict.fromkeys(worlds))}
     positions = np.concatenate([d.positions for d in data])
     world = np.concatenate([np.full(len(d), world_id[w]) for d, w in zip(data, worlds)])
-    miner = TupleMiner(positions, world, cfg)
+    first_segment = np.cumsum([0] + [len(d.segments) for d in data])
+    segment = np.concatenate([d.segment + first_segment[i] for i, d in enumerate(data)])
+    miner = TupleMiner(positions, world, cfg, segment)
     t0 = time.perf_counter()
-    parts = [precompute_inputs(d, cfg.network, cfg.variants, cfg.augment_translation_m, data_rng, progress)
+    parts = [precompute_inputs(d, cfg.network, cfg.variants, cfg.augment_translation_m, data_rng, progress,
+                               upper_fov_prob=cfg.augment_upper_fov_prob,
+                               upper_fov_deg=cfg.augment_upper_fov_deg)
              for d in data]
     pts = np.concatenate([p for p, _ in parts])
     img = np.concatenate([m for _, m in parts])

@@ -59,6 +59,8 @@ def _hdl64_elevations() -> tuple[float, ...]:
 LIDAR_MODELS: dict[str, LidarModel] = {
     "vlp16": LidarModel("vlp16", tuple(float(x) for x in np.linspace(-15, 15, 16)), 1800,
                         max_range_m=100.0, range_noise_m=0.02),
+    "hdl32": LidarModel("hdl32", tuple(float(x) for x in np.linspace(-30.67, 10.67, 32)), 1800,
+                        max_range_m=100.0, range_noise_m=0.02),
     "hdl64": LidarModel("hdl64", _hdl64_elevations(), 1800, max_range_m=120.0, range_noise_m=0.015),
     "os128": LidarModel("os128", tuple(float(x) for x in np.linspace(-22.5, 22.5, 128)), 1024,
                         max_range_m=120.0, range_noise_m=0.02),
