@@ -1,0 +1,78 @@
+"""Where the merge server's memory sits: feed the soak's stream, then drop each part in turn.
+
+The keyframes of ``bench/soak_server.py`` (a simulated dataset looped, every loop
+under new segment names) go into one MergeServer for ``--loops`` loops with an
+update every 100 keyframes; then the iSAM2 states, the pair matchers, the
+hypotheses and registrations, the segments and the store are released one after
+the other, each followed by ``gc.collect()`` and glibc's ``malloc_trim(0)``, and
+the resident memory is printed after each step.
+
+    python bench/probe_server_memory.py --loops 10 --work /tmp/bev_tiny
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import dataclasses
+import gc
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+
+
+def main() -> int:
+    from eval_sim import _keyframes
+    from soak_server import rss_mb
+
+    from automerge_core.server import MergeServer, ServerConfig
+
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--loops", type=int, default=10, help="loops of the dataset (default 10)")
+    ap.add_argument("--preset", default="tiny", help="simulator preset (default tiny)")
+    ap.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
+    ap.add_argument("--work", type=Path, default=None, help="dataset / keyframe cache directory")
+    args = ap.parse_args()
+    work = args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}"
+    kfs = _keyframes(work, args.preset, args.seed)
+    stream = sorted((kf for bag in kfs.values() for kf in bag), key=lambda k: k.stamp_ns)
+    span_ns = stream[-1].stamp_ns - stream[0].stamp_ns + 10**9
+    libc = ctypes.CDLL("libc.so.6")
+
+    def report(what: str) -> None:
+        gc.collect()
+        libc.malloc_trim(0)
+        print(f"{what:<42} RSS {rss_mb():7.1f} MB", flush=True)
+
+    report("dataset loaded")
+    with tempfile.TemporaryDirectory() as tmp:
+        srv = MergeServer(ServerConfig(), store_path=Path(tmp) / "server.db")
+        fed = 0
+        for loop in range(args.loops):
+            for kf in stream:
+                srv.add_keyframe(dataclasses.replace(kf, segment_id=f"L{loop:04d}_{kf.segment_id}",
+                                                     stamp_ns=kf.stamp_ns + loop * span_ns))
+                fed += 1
+                if fed % 100 == 0:
+                    srv.update()
+        srv.update()
+        report(f"{fed} keyframes, {len(srv.segments())} segments")
+        srv.backend.keep_only(set())
+        report("without the iSAM2 states")
+        srv._matchers.clear()
+        report("without the pair matchers")
+        srv._hypotheses.clear()
+        srv._registrations.clear()
+        report("without hypotheses and registrations")
+        srv._segments.clear()
+        report("without the segments")
+        srv.close()
+        report("store closed")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
