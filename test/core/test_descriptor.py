@@ -270,7 +270,8 @@ def test_shipped_fused_model_recognizes_held_out_places() -> None:
 def test_network_model_id_names_the_weights(random_weights, tmp_path) -> None:
     """Messages carry name@digest: two trainings of "fused" are never compared."""
     a = get_descriptor("fused", weights=random_weights)
-    assert a.model_id.startswith("fused@") and a.model_id == get_descriptor("fused", weights=random_weights).model_id
+    assert a.model_id.startswith("fused@")
+    assert a.model_id == get_descriptor("fused", weights=random_weights).model_id
     assert get_descriptor("point", weights=random_weights).model_id.startswith("point@")
     torch.manual_seed(1)
     other = tmp_path / "other.pt"

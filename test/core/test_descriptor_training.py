@@ -100,7 +100,7 @@ def test_miner_draws_a_positive_from_another_segment_where_there_is_one(data) ->
 def test_upper_fov_augmentation_removes_what_a_narrow_sensor_misses(data) -> None:
     """With the augmentation on every crop, nothing lies above the drawn elevation."""
     cfg = SMALL
-    full_pts, full = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False)
+    _, full = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False)
     _, cut = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False,
                                upper_fov_prob=1.0, upper_fov_deg=(2.0, 2.0))
     span = cfg.proj_elevation_max_deg - cfg.proj_elevation_min_deg

@@ -72,7 +72,7 @@ class BevSpectrum:
     """The BEV spectrum descriptor; registry name ``"bev_spectrum"``."""
 
     name = "bev_spectrum"
-    model_id = "bev_spectrum"
+    model_id = name  # no weights: the name says it all
 
     def __init__(self, config: BevSpectrumConfig | None = None) -> None:
         self.config = config or BevSpectrumConfig()

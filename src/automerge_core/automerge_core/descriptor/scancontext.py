@@ -70,7 +70,7 @@ class ScanContext:
     """The Scan Context descriptor; registry name ``"scancontext"``."""
 
     name = "scancontext"
-    model_id = "scancontext"
+    model_id = name  # no weights: the name says it all
 
     def __init__(self, config: ScanContextConfig | None = None) -> None:
         self.config = config or ScanContextConfig()
