@@ -70,3 +70,4 @@
     ambiguity_ratio: 1.0
     max_factors_per_overlap: 10
     max_graph_overlaps_per_segment: 8
+    max_optimized_segments: 16

@@ -93,3 +93,33 @@ def test_fit_T_map_odom_recovers_a_rigid_offset_on_a_straight_line():
     T_odom = np.array([make_T(None, [5.0 * i, 0, 0]) for i in range(10)])
     T = make_T(rot_z(0.4), [3.0, -7.0, 1.0])
     np.testing.assert_allclose(fit_T_map_odom(T_odom, T[None] @ T_odom), T, atol=1e-9)
+
+
+def test_a_segment_solved_against_a_fixed_one_lands_where_the_joint_solve_puts_it():
+    """Map as a prior: A frozen at its jointly optimized poses, B alone against it."""
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    init = {"B": _warm_start(A, B)}
+    joint = PoseGraphBackend().solve("A", odom, closures, init)
+    be = PoseGraphBackend()
+    half = [c for c in closures if c.idx_b < 40]
+    be.solve("A", {"B": _odom(B, 40)}, half, init, fixed={"A": joint.poses["A"]})
+    state = be._states["A"]
+    sol = be.solve("A", {"B": odom["B"]}, closures, init, fixed={"A": joint.poses["A"]})
+    assert be._states["A"] is state  # incremental with the same fixed segments
+    assert set(sol.T_map_odom) == {"B"}
+    np.testing.assert_array_equal(sol.poses["A"], joint.poses["A"])
+    d = np.linalg.norm(sol.poses["B"][:, :3, 3] - joint.poses["B"][:, :3, 3], axis=1)
+    assert d.max() < 0.05
+    # a closure between two fixed segments is only evaluated
+    both = PoseGraphBackend().solve("A", {}, closures, init, fixed=joint.poses)
+    assert both.residuals_m.keys() == {c.key() for c in closures}
+    assert max(both.residuals_m.values()) < 0.5
+
+
+def test_a_free_segment_that_reaches_no_fixed_one_is_held_not_left_floating():
+    A, B = _two_segments(drift=0.0)
+    sol = PoseGraphBackend().solve("A", {"B": _odom(B)}, [], {"B": _warm_start(A, B)},
+                                   fixed={"A": _odom(A)})
+    np.testing.assert_allclose(sol.poses["B"], _warm_start(A, B)[None] @ _odom(B), atol=1e-6)

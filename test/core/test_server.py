@@ -190,14 +190,17 @@ def _corrupt_registration(monkeypatch, pair: tuple[str, str]) -> None:
     monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
 
 
-def _spy_on_graphs(monkeypatch) -> list[list]:
-    """The closure factors of every pose-graph solve, in call order."""
+def _spy_on_graphs(monkeypatch, fixed_seen: list | None = None) -> list[list]:
+    """The closure factors of every pose-graph solve, in call order (and the fixed
+    segments of each into ``fixed_seen``)."""
     seen: list[list] = []
     real = server_mod.PoseGraphBackend.solve
 
-    def spy(self, anchor, odom, closures, init):
+    def spy(self, anchor, odom, closures, init, fixed=None):
         seen.append(list(closures))
-        return real(self, anchor, odom, closures, init)
+        if fixed_seen is not None:
+            fixed_seen.append(sorted(fixed or {}))
+        return real(self, anchor, odom, closures, init, fixed)
 
     monkeypatch.setattr(server_mod.PoseGraphBackend, "solve", spy)
     return seen
@@ -273,6 +276,40 @@ def test_overlaps_left_out_of_the_graph_are_still_checked(offline, monkeypatch, 
     status = {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
     assert status[wrong] == ("contradicted" if corrupt else "accepted")
     assert r.clusters == [["A", "B", "C"], ["D"]]
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+
+
+def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when_they_grow(
+        offline, monkeypatch):
+    """Cluster A-B-C with at most 2 optimized segments: once settled (unchanged over an
+    update), the two oldest are frozen and C is solved against them, in the same place;
+    a keyframe more for a frozen segment solves the cluster whole again."""
+    segs, ref = offline
+    fixed_seen: list = []
+    _spy_on_graphs(monkeypatch, fixed_seen)
+    srv = MergeServer(ServerConfig(max_optimized_segments=2))
+    held_back = {n: s.keyframes[-1] for n, s in segs.items()}
+    for kf in _all_keyframes(segs):
+        if kf is not held_back[kf.segment_id]:
+            srv.add_keyframe(kf)
+    srv.update()
+    srv.update()  # now settled: the two with the oldest first keyframes freeze
+    assert fixed_seen[-1] == []
+    r = srv.update()
+    order = sorted("ABC", key=lambda s: segs[s].keyframes[0].stamp_ns)
+    assert fixed_seen[-1] == sorted(order[:2])
+    assert r.clusters == ref.clusters
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+    frozen = order[0]
+    before = r.poses[frozen].copy()
+    r = srv.update()
+    np.testing.assert_array_equal(r.poses[frozen], before)  # constants while frozen
+    srv.add_keyframe(held_back[frozen])
+    r = srv.update()
+    assert fixed_seen[-1] == [] and r.clusters == ref.clusters  # thawed: solved whole
+    assert len(r.poses[frozen]) == len(segs[frozen].keyframes)
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
 

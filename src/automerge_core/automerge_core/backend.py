@@ -13,6 +13,14 @@ iSAM2. When membership changes (a merge, or a merge undone), the cluster is
 rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
 cluster's spanning tree of overlaps), iterated ``rebuild_iterations`` times
 (Gauss-Newton steps with relinearization, QR factorization).
+
+Fixed segments (map as a prior): segments whose poses the caller has frozen
+are constants, not variables. A closure to one of them becomes a robust prior
+on the other keyframe, a closure between two of them is only evaluated, and
+they fix the gauge instead of the anchor prior. A street's hundredth pass is
+then optimized against the earlier ones instead of jointly with all of them:
+the elimination's separators, and the memory of the Bayes tree, no longer
+grow with the square of the passes.
 """
 
 from __future__ import annotations
@@ -83,8 +91,8 @@ class ClosureFactor:
 
 @dataclass
 class ClusterSolution:
-    """T_map_odom per segment, optimized keyframe poses (n, 4, 4) per segment
-    (T_map_keyframe), and each closure's translation residual [m]."""
+    """T_map_odom per free segment, optimized keyframe poses (n, 4, 4) per segment
+    (T_map_keyframe, fixed ones included), and each closure's translation residual [m]."""
 
     T_map_odom: dict[str, np.ndarray]
     poses: dict[str, np.ndarray]
@@ -110,11 +118,39 @@ def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
     return make_T(R, t)
 
 
+def _ungauged(odom: dict[str, np.ndarray], closures: list[ClosureFactor],
+              fixed: dict[str, np.ndarray]) -> list[str]:
+    """With fixed segments: the smallest free segment of each group of free segments
+    that no closure ties to a fixed one (such a group would float)."""
+    if not fixed:
+        return []
+    parent = {s: s for s in odom}
+
+    def root(s: str) -> str:
+        while parent[s] != s:
+            parent[s] = parent[parent[s]]
+            s = parent[s]
+        return s
+
+    tied: set[str] = set()
+    for c in closures:
+        if c.seg_a in fixed or c.seg_b in fixed:
+            tied.add(c.seg_b if c.seg_a in fixed else c.seg_a)
+        else:
+            parent[root(c.seg_a)] = root(c.seg_b)
+    tied_roots = {root(s) for s in tied}
+    first: dict[str, str] = {}
+    for s in sorted(odom):
+        first.setdefault(root(s), s)
+    return [s for r, s in first.items() if r not in tied_roots]
+
+
 class _State:
     def __init__(self) -> None:
         self.slots: dict[str, int] = {}
         self.n: dict[str, int] = {}
         self.closures: set[tuple[str, int, str, int]] = set()
+        self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
         self.isam = None
         self.estimate = None
 
@@ -154,23 +190,46 @@ class PoseGraphBackend:
                 del self._states[a]
 
     def solve(self, anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
-              init_T_map_odom: dict[str, np.ndarray]) -> ClusterSolution:
-        """Optimize the cluster whose segments are ``odom``'s keys.
+              init_T_map_odom: dict[str, np.ndarray],
+              fixed: dict[str, np.ndarray] | None = None) -> ClusterSolution:
+        """Optimize the cluster whose segments are ``odom``'s keys (plus ``fixed``'s).
 
         odom: segment -> (n, 4, 4) T_odom_keyframe (a growing prefix across calls);
         init_T_map_odom: warm start per segment (the anchor's is ignored: identity).
+        fixed: segment -> (n, 4, 4) T_map_keyframe held constant (frozen segments;
+        their odometry is not needed). Every free segment must reach a fixed one
+        through the closures when ``fixed`` is not empty (they carry the gauge).
         While the cluster stays incremental, a closure already in the graph (same
         keyframe pair) keeps its first measurement; a rebuild uses the current ones.
         """
         import gtsam
 
+        fixed = fixed or {}
         st = self._states.get(anchor)
-        keys = {c.key() for c in closures}
+        # closures between two fixed segments constrain nothing: evaluated only
+        graph_closures = [c for c in closures if not (c.seg_a in fixed and c.seg_b in fixed)]
+        keys = {c.key() for c in graph_closures}
+        fixed_n = {s: len(P) for s, P in fixed.items()}
         incremental = (
-            st is not None and set(st.slots) == set(odom)
+            st is not None and set(st.slots) == set(odom) and st.fixed == fixed_n
             and all(len(odom[s]) >= st.n[s] for s in odom) and st.closures <= keys
         )
         odom_noise, closure_noise, prior_noise = self._noises()
+
+        def add_closure(graph, slots, c: ClosureFactor) -> None:
+            if c.seg_a in fixed:  # T_map_b = T_map_a(fixed) T_a_b
+                graph.add(gtsam.PriorFactorPose3(self._key(slots[c.seg_b], c.idx_b),
+                                                 gtsam.Pose3(fixed[c.seg_a][c.idx_a] @ c.T_a_b),
+                                                 closure_noise))
+            elif c.seg_b in fixed:  # T_map_a = T_map_b(fixed) T_a_b^-1
+                graph.add(gtsam.PriorFactorPose3(self._key(slots[c.seg_a], c.idx_a),
+                                                 gtsam.Pose3(fixed[c.seg_b][c.idx_b] @ inv_T(c.T_a_b)),
+                                                 closure_noise))
+            else:
+                graph.add(gtsam.BetweenFactorPose3(self._key(slots[c.seg_a], c.idx_a),
+                                                   self._key(slots[c.seg_b], c.idx_b),
+                                                   gtsam.Pose3(c.T_a_b), closure_noise))
+
         if incremental:
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
@@ -186,12 +245,10 @@ class PoseGraphBackend:
                     prev = prev @ rel
                     values.insert(self._key(slot, i), gtsam.Pose3(prev))
                 st.n[s] = len(T)
-            for c in closures:
+            for c in graph_closures:
                 if c.key() in st.closures:
                     continue
-                graph.add(gtsam.BetweenFactorPose3(self._key(st.slots[c.seg_a], c.idx_a),
-                                                   self._key(st.slots[c.seg_b], c.idx_b),
-                                                   gtsam.Pose3(c.T_a_b), closure_noise))
+                add_closure(graph, st.slots, c)
                 st.closures.add(c.key())
             if graph.size() > 0:
                 st.isam.update(graph, values)
@@ -201,6 +258,7 @@ class PoseGraphBackend:
         else:
             st = _State()
             st.slots = {s: k for k, s in enumerate(sorted(odom))}
+            st.fixed = fixed_n
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             for s in sorted(odom):
@@ -215,13 +273,15 @@ class PoseGraphBackend:
                             self._key(slot, i - 1), self._key(slot, i),
                             gtsam.Pose3(inv_T(T[i - 1]) @ T[i]), odom_noise))
                 st.n[s] = len(T)
-                if s == anchor:
+                if s == anchor and not fixed:
                     graph.add(gtsam.PriorFactorPose3(self._key(slot, 0), gtsam.Pose3(T[0]), prior_noise))
-            for c in sorted(closures, key=lambda c: c.key()):
-                graph.add(gtsam.BetweenFactorPose3(self._key(st.slots[c.seg_a], c.idx_a),
-                                                   self._key(st.slots[c.seg_b], c.idx_b),
-                                                   gtsam.Pose3(c.T_a_b), closure_noise))
+            for c in sorted(graph_closures, key=lambda c: c.key()):
+                add_closure(graph, st.slots, c)
                 st.closures.add(c.key())
+            for s in _ungauged(odom, graph_closures, fixed):  # (only a caller's slip leaves one)
+                log.warning("cluster %s: %s reaches no fixed segment; held at its warm start", anchor, s)
+                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[s], 0),
+                                                 values.atPose3(self._key(st.slots[s], 0)), prior_noise))
             ip = gtsam.ISAM2Params()
             ip.setRelinearizeThreshold(self.config.relinearize_threshold)
             ip.relinearizeSkip = 1
@@ -235,10 +295,10 @@ class PoseGraphBackend:
                     break  # converged: the next incremental update starts from a settled tree
             st.estimate = st.isam.calculateEstimate()
             self._states[anchor] = st
-        return self._solution(st, odom, closures)
+        return self._solution(st, odom, closures, fixed)
 
-    def _solution(self, st: _State, odom: dict[str, np.ndarray],
-                  closures: list[ClosureFactor]) -> ClusterSolution:
+    def _solution(self, st: _State, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
+                  fixed: dict[str, np.ndarray]) -> ClusterSolution:
         import gtsam
 
         keys = np.array(list(st.estimate.keys()), dtype=np.int64)
@@ -256,5 +316,6 @@ class PoseGraphBackend:
             X = allT[np.searchsorted(keys, want)]
             poses[s] = X
             T_map_odom[s] = fit_T_map_odom(T, X)
+        poses.update(fixed)  # (their T_map_odom is the caller's, fitted when it froze them)
         res = {c.key(): closure_residual_m(poses, c) for c in closures}
         return ClusterSolution(T_map_odom, poses, res)

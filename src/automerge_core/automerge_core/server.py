@@ -87,6 +87,17 @@ class ServerConfig:
         little independent evidence (the 10-minute soak: 621 MB at the end with
         all, 478 MB with 8). Overlaps left out of the graph are still checked
         against the optimized poses (consistency).
+    max_optimized_segments: segments a cluster's pose graph optimizes jointly.
+        Beyond this many, the oldest settled segments (no new keyframes since the
+        previous update) are frozen at their optimized poses, until half this many
+        remain free, and the newer ones are optimized against them (map as a
+        prior, automerge_core.backend). Every pass over a street enters the
+        elimination there, so jointly the pose graph's memory grows with the square
+        of the passes; frozen, it stays that of this many. Overlaps between frozen
+        segments are still checked against their poses. A frozen segment thaws
+        (its cluster is solved whole again) when it grows or leaves the cluster,
+        or the cluster's anchor changes; a restarted server solves every cluster
+        whole at its first update.
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -102,6 +113,7 @@ class ServerConfig:
     ambiguity_ratio: float = 1.0
     max_factors_per_overlap: int = 10
     max_graph_overlaps_per_segment: int = 8
+    max_optimized_segments: int = 16
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.clustering, self.backend, self.auth):
@@ -112,6 +124,8 @@ class ServerConfig:
             raise ConfigError("ambiguity_ratio > 0 and max_factors_per_overlap >= 2 required")
         if self.max_graph_overlaps_per_segment < 1:
             raise ConfigError("max_graph_overlaps_per_segment >= 1 required")
+        if self.max_optimized_segments < 2:
+            raise ConfigError("max_optimized_segments >= 2 required")
 
 
 @dataclass
@@ -256,6 +270,9 @@ class MergeServer:
         self._dim: int | None = self.store.get_meta("dim")
         self.stats: dict[str, int] = dict(self.store.get_meta("stats", {}))
         self._revision: int = int(self.store.get_meta("revision", 0))
+        # cluster anchor -> frozen segment -> (T_map_odom, (n, 4, 4) T_map_keyframe)
+        self._frozen: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+        self._n_at_update: dict[str, int] = {}  # keyframes per segment at the previous update
         replayed = self.store.keyframes()
         for kf in replayed:
             self._admit(kf)
@@ -544,6 +561,7 @@ class MergeServer:
                 contradicted[k] = f"contradicted by its cluster (median residual {-neg_r:.1f} m)"
                 by_residual.append(k)
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
+        self._freeze_settled(clusters, T_map_odom, poses)
         result = self._result(segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                               contradicted, weights)
         self.store.replace_ledger([_record_dict(o) for o in result.overlaps], weights)
@@ -562,6 +580,35 @@ class MergeServer:
                     acc[seg] = acc.get(seg, 0.0) + w
         return {seg for seg, w in contra_w.items()
                 if seg in live_w and w >= self.config.ambiguity_ratio * live_w[seg]}
+
+    def _frozen_in(self, anchor: str, members: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The cluster's frozen segments, or none when one of them grew or left it."""
+        frozen = self._frozen.get(anchor, {})
+        if any(s not in members or len(P) != self._segments[s].n for s, (_, P) in frozen.items()):
+            return {}
+        return frozen
+
+    def _freeze_settled(self, clusters: list[list[str]], T_map_odom: dict[str, np.ndarray],
+                        poses: dict[str, np.ndarray]) -> None:
+        """After an update: freeze the oldest settled segments of clusters that optimize
+        more than ``max_optimized_segments``, down to half of them."""
+        cap = self.config.max_optimized_segments
+        frozen_now: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+        for members in clusters:
+            anchor = members[0]
+            frozen = dict(self._frozen_in(anchor, members))
+            free = [s for s in members if s not in frozen]
+            if len(free) > cap:
+                settled = sorted((s for s in free if self._segments[s].n == self._n_at_update.get(s)),
+                                 key=lambda s: (int(self._segments[s].stamps[0]), s))
+                for s in settled[: len(free) - cap // 2]:
+                    frozen[s] = (T_map_odom[s].copy(), poses[s].copy())
+                if len(frozen) > len(self._frozen_in(anchor, members)):
+                    log.info("cluster %s: %d of %d segments frozen", anchor, len(frozen), len(members))
+            if frozen:
+                frozen_now[anchor] = frozen
+        self._frozen = frozen_now
+        self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
 
     def _solve(self, clusters: list[list[str]], live: list[int],
                overlaps: list[tuple[OverlapHypothesis, dict | None, np.ndarray]]):
@@ -589,12 +636,13 @@ class MergeServer:
             init, tree = _spanning_tree(anchor, members, edges, self.config.clustering)
             in_graph = _graph_edges(edges, tree, self.config.max_graph_overlaps_per_segment,
                                     self.config.clustering)
-            odom = {s: self._segments[s].T[: self._segments[s].n] for s in members}
+            frozen = self._frozen_in(anchor, members)
+            odom = {s: self._segments[s].T[: self._segments[s].n] for s in members if s not in frozen}
             factors: list[ClosureFactor] = []
             owner: dict[tuple, int] = {}
             left_out: list[tuple[int, list[ClosureFactor]]] = []
             for h, T_a_b, k in edges:
-                Ta, Tb = odom[h.seg_a], odom[h.seg_b]
+                Ta, Tb = (self._segments[x].T[: self._segments[x].n] for x in (h.seg_a, h.seg_b))
                 rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
                 mine = [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
                         for m in _factor_rows(len(h.idx_a), self.config.max_factors_per_overlap)]
@@ -603,8 +651,9 @@ class MergeServer:
                     continue
                 factors += mine
                 owner.update((f.key(), k) for f in mine)
-            sol = self.backend.solve(anchor, odom, factors, init)
+            sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in frozen.items()})
             T_map_odom.update(sol.T_map_odom)
+            T_map_odom.update((s, T) for s, (T, _) in frozen.items())
             poses.update(sol.poses)
             by_overlap: dict[int, list[float]] = {}
             for key, r in sol.residuals_m.items():
