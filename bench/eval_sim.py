@@ -1,9 +1,11 @@
 """Evaluate the merge server on a simulated city: overlaps, wrong merges, ATE, growth run.
 
     python bench/eval_sim.py --preset tiny --seed 0 --work /tmp/eval_tiny [--growth-chunk-m 300]
+    python bench/eval_sim.py --preset demo --seed 1 --work /tmp/eval_demo1 --descriptor fused
 
 Generates the preset (unless WORK already holds it), runs the agent pipeline on
-every bag (keyframes cached in WORK/keyframes.pkl), then the server offline
+every bag (keyframes cached in WORK/keyframes.pkl, or keyframes_<descriptor>.pkl
+for an agent descriptor other than config/agent.yaml's), then the server offline
 (all keyframes, one update) and, with --growth-chunk-m, a growth run: every
 segment revealed in chunks of that length, an update after each stage, the
 clusters of every stage printed; the final clusters must equal the offline
@@ -26,18 +28,21 @@ from automerge_core.eval.metrics import (cluster_ate, overlap_precision_recall, 
 from automerge_core.server import MergeServer, ServerConfig
 
 
-def _keyframes(work: Path, preset: str, seed: int) -> dict:
-    cache = work / "keyframes.pkl"
+def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None) -> dict:
+    cache = work / ("keyframes.pkl" if descriptor is None else f"keyframes_{descriptor}.pkl")
     if cache.exists():
         return pickle.loads(cache.read_bytes())
     if not (work / "ground_truth.json").exists():
         subprocess.run(["automerge", "sim", "--preset", preset, "--seed", str(seed), "--out", str(work)],
                        check=True)
-    from automerge_core.agent import run_agent_on_bag
+    from automerge_core.agent import AgentConfig, run_agent_on_bag
 
+    config = AgentConfig()
+    if descriptor is not None:
+        config.descriptor.model = descriptor
     kfs = {}
     for bag in sorted(p for p in work.iterdir() if p.is_dir() and (p / "metadata.yaml").exists()):
-        kfs[bag.name] = run_agent_on_bag(bag, progress=True)
+        kfs[bag.name] = run_agent_on_bag(bag, config, progress=True)
     cache.write_bytes(pickle.dumps(kfs))
     return kfs
 
@@ -64,12 +69,17 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", required=True, help="folder for the simulated bags and caches")
     ap.add_argument("--growth-chunk-m", type=float, default=0.0, help="growth run chunk length (0: none)")
+    ap.add_argument("--max-optimized-segments", type=int, default=0,
+                    help="growth run: ServerConfig.max_optimized_segments (default: the config's), to see "
+                         "what freezing settled segments costs")
+    ap.add_argument("--descriptor", default=None,
+                    help="the agents' place descriptor (registry name; default: the agent config's)")
     args = ap.parse_args()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
     from automerge_core.sim import load_ground_truth
 
-    kfs = _keyframes(work, args.preset, args.seed)
+    kfs = _keyframes(work, args.preset, args.seed, args.descriptor)
     gt = load_ground_truth(work)
     srv = MergeServer(ServerConfig())
     for ks in kfs.values():
@@ -80,7 +90,10 @@ def main() -> int:
     out = {"offline": _evaluate(offline, gt), "offline_update_s": time.perf_counter() - t0}
     print(json.dumps(out["offline"], indent=1, default=str))
     if args.growth_chunk_m > 0:
-        srv = MergeServer(ServerConfig())
+        config = ServerConfig()
+        if args.max_optimized_segments:
+            config.max_optimized_segments = args.max_optimized_segments
+        srv = MergeServer(config)
         stages = []
         allk = [k for ks in kfs.values() for k in ks]
         step = args.growth_chunk_m
@@ -90,14 +103,20 @@ def main() -> int:
             for k in batch:
                 srv.add_keyframe(k)
             r = srv.update()
-            stages.append({"revealed_m": limit, "clusters": r.clusters})
-            print(f"growth: segments revealed up to {limit:.0f} m -> clusters {r.clusters}")
+            stages.append({"revealed_m": limit, "clusters": r.clusters, "frozen": r.stats["segments_frozen"]})
+            print(f"growth: segments revealed up to {limit:.0f} m -> clusters {r.clusters}, "
+                  f"{r.stats['segments_frozen']} segments frozen")
             if all(k.distance_m < limit for k in allk):
                 break
             limit += step
+        r = srv.update()  # the last stage's freezes take effect
         out["growth"] = stages
-        out["growth_final_equals_offline"] = stages[-1]["clusters"] == offline.clusters
+        out["growth_final"] = _evaluate(r, gt)
+        out["growth_final_equals_offline"] = r.clusters == offline.clusters
+        print("growth final:", json.dumps(out["growth_final"]["ate_aligned_m"]), "frozen:",
+              r.stats["segments_frozen"])
         print("growth final == offline:", out["growth_final_equals_offline"])
+    out["descriptor"] = next(iter(k.model for ks in kfs.values() for k in ks), None)
     (work / "eval.json").write_text(json.dumps(out, indent=1, default=str) + "\n")
     print(f"offline update {out['offline_update_s']:.1f} s; wrote {work / 'eval.json'}")
     ok = out["offline"]["precision"] == 1.0 and not out["offline"]["wrong_merges"]

@@ -101,21 +101,24 @@ def server_soak(args: argparse.Namespace) -> int:
         store = Path(tmp) / "server.db"
         if args.tracemalloc:
             tracemalloc.start()
-        srv = MergeServer(ServerConfig(), store_path=store)
+        config = ServerConfig()
+        if args.max_optimized_segments:
+            config.max_optimized_segments = args.max_optimized_segments
+        srv = MergeServer(config, store_path=store)
         t0 = time.monotonic()
         deadline = t0 + 60 * args.minutes
         next_sample, fed, loop, last_update_s, updates = t0 + args.sample_s, 0, 0, 0.0, 0
-        rejected = 0
-        print(f"{'t_s':>7} {'loop':>5} {'keyframes':>9} {'segments':>8} {'RSS_MB':>8} {'heap_MB':>8} "
-              f"{'store_MB':>8} {'update_s':>8}")
+        rejected, frozen = 0, 0
+        print(f"{'t_s':>7} {'loop':>5} {'keyframes':>9} {'segments':>8} {'frozen':>6} {'RSS_MB':>8} "
+              f"{'heap_MB':>8} {'store_MB':>8} {'update_s':>8}")
 
         def sample() -> None:
             heap = tracemalloc.get_traced_memory()[0] / 2**20 if args.tracemalloc else None
             r = {"t_s": time.monotonic() - t0, "loop": loop, "keyframes": fed - rejected,
-                 "segments": len(srv.segments()), "rss_mb": rss_mb(), "heap_mb": heap,
+                 "segments": len(srv.segments()), "frozen": frozen, "rss_mb": rss_mb(), "heap_mb": heap,
                  "store_mb": dir_mb(Path(tmp)), "update_s": last_update_s}
             rows.append(r)
-            print(f"{r['t_s']:7.0f} {loop:5d} {r['keyframes']:9d} {r['segments']:8d} {r['rss_mb']:8.1f} "
+            print(f"{r['t_s']:7.0f} {loop:5d} {r['keyframes']:9d} {r['segments']:8d} {frozen:6d} {r['rss_mb']:8.1f} "
                   f"{heap if heap is not None else float('nan'):8.1f} {r['store_mb']:8.1f} {last_update_s:8.2f}",
                   flush=True)
 
@@ -129,7 +132,7 @@ def server_soak(args: argparse.Namespace) -> int:
                 rejected += not ok
                 if fed % args.update_every == 0:
                     u0 = time.perf_counter()
-                    srv.update()
+                    frozen = srv.update().stats["segments_frozen"]
                     last_update_s, updates = time.perf_counter() - u0, updates + 1
                 if time.monotonic() >= next_sample:
                     sample()
@@ -245,6 +248,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--warmup-frac", type=float, default=0.25,
                     help="share of the run left out of the slope fit (default 0.25)")
     ap.add_argument("--no-geometry", action="store_true", help="server soak: keyframes without sub-maps")
+    ap.add_argument("--max-optimized-segments", type=int, default=0,
+                    help="server soak: ServerConfig.max_optimized_segments (default: the config's)")
     ap.add_argument("--tracemalloc", action="store_true", help="also trace the Python heap (slower)")
     ap.add_argument("--agent", action="store_true", help="soak the agent pipeline instead of the server")
     ap.add_argument("--agent-store-entries", type=int, default=300,

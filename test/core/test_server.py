@@ -281,14 +281,16 @@ def test_overlaps_left_out_of_the_graph_are_still_checked(offline, monkeypatch, 
 
 
 def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when_they_grow(
-        offline, monkeypatch):
+        offline, monkeypatch, tmp_path):
     """Cluster A-B-C with at most 2 optimized segments: once settled (unchanged over an
     update), the two oldest are frozen and C is solved against them, in the same place;
-    a keyframe more for a frozen segment solves the cluster whole again."""
+    a restarted server keeps them frozen; a keyframe more for a frozen segment solves the
+    cluster whole again."""
     segs, ref = offline
     fixed_seen: list = []
     _spy_on_graphs(monkeypatch, fixed_seen)
-    srv = MergeServer(ServerConfig(max_optimized_segments=2))
+    config = ServerConfig(max_optimized_segments=2)
+    srv = MergeServer(config, store_path=tmp_path / "server.db")
     held_back = {n: s.keyframes[-1] for n, s in segs.items()}
     for kf in _all_keyframes(segs):
         if kf is not held_back[kf.segment_id]:
@@ -302,9 +304,13 @@ def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when
     assert r.clusters == ref.clusters
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+    assert r.stats["segments_frozen"] == 2
     frozen = order[0]
     before = r.poses[frozen].copy()
+    srv.close()
+    srv = MergeServer(config, store_path=tmp_path / "server.db")  # restarted on its store
     r = srv.update()
+    assert fixed_seen[-1] == sorted(order[:2])
     np.testing.assert_array_equal(r.poses[frozen], before)  # constants while frozen
     srv.add_keyframe(held_back[frozen])
     r = srv.update()

@@ -96,8 +96,8 @@ class ServerConfig:
         of the passes; frozen, it stays that of this many. Overlaps between frozen
         segments are still checked against their poses. A frozen segment thaws
         (its cluster is solved whole again) when it grows or leaves the cluster,
-        or the cluster's anchor changes; a restarted server solves every cluster
-        whole at its first update.
+        or the cluster's anchor changes. The frozen poses are stored, so a
+        restarted server keeps them.
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -271,7 +271,7 @@ class MergeServer:
         self.stats: dict[str, int] = dict(self.store.get_meta("stats", {}))
         self._revision: int = int(self.store.get_meta("revision", 0))
         # cluster anchor -> frozen segment -> (T_map_odom, (n, 4, 4) T_map_keyframe)
-        self._frozen: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+        self._frozen: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = self.store.frozen()
         self._n_at_update: dict[str, int] = {}  # keyframes per segment at the previous update
         replayed = self.store.keyframes()
         for kf in replayed:
@@ -603,10 +603,12 @@ class MergeServer:
                                  key=lambda s: (int(self._segments[s].stamps[0]), s))
                 for s in settled[: len(free) - cap // 2]:
                     frozen[s] = (T_map_odom[s].copy(), poses[s].copy())
-                if len(frozen) > len(self._frozen_in(anchor, members)):
+                if settled:
                     log.info("cluster %s: %d of %d segments frozen", anchor, len(frozen), len(members))
             if frozen:
                 frozen_now[anchor] = frozen
+        if {a: set(f) for a, f in frozen_now.items()} != {a: set(f) for a, f in self._frozen.items()}:
+            self.store.replace_frozen(frozen_now)
         self._frozen = frozen_now
         self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
 
@@ -702,6 +704,7 @@ class MergeServer:
         stats["clusters"] = len(clusters)
         stats["closures_accepted"] = sum(c.accepted for c in closures)
         stats["closures_rejected"] = len(closures) - stats["closures_accepted"]
+        stats["segments_frozen"] = sum(len(f) for f in self._frozen.values())  # as of the next update
         return MergeResult(self._revision, clusters, cluster_of, T_map_odom, poses, stamps, closures,
                            orecs, dict(sorted(weights.items())), dict(sorted(overlap_m.items())), stats,
                            self.needed_geometry())

@@ -3,7 +3,8 @@
 Everything the server receives is written (and committed) as it arrives:
 keyframes (descriptor blobs, poses, stamps, model), sub-map geometry, the
 cached results of sub-map registrations (the expensive step), the rejection
-counters, and the latest closure ledger and weights.  A server reopened on
+counters, the latest closure ledger and weights, and the frozen segments'
+poses (so that a restarted server does not solve a large cluster whole).  A server reopened on
 the same file replays the keyframes and reuses the cached registrations, so
 it reaches the same result without recomputing the ICP.
 """
@@ -42,6 +43,8 @@ CREATE TABLE IF NOT EXISTS registrations (key TEXT PRIMARY KEY, value TEXT NOT N
 CREATE TABLE IF NOT EXISTS ledger (id INTEGER PRIMARY KEY, record TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS weights (a TEXT NOT NULL, b TEXT NOT NULL, w REAL NOT NULL,
     PRIMARY KEY (a, b));
+CREATE TABLE IF NOT EXISTS frozen (segment_id TEXT PRIMARY KEY, anchor TEXT NOT NULL,
+    T_map_odom BLOB NOT NULL, poses BLOB NOT NULL);
 """
 
 
@@ -154,3 +157,20 @@ class KeyframeStore:
 
     def ledger(self) -> list[dict]:
         return [json.loads(r) for (r,) in self.db.execute("SELECT record FROM ledger ORDER BY id")]
+
+    # -- frozen segments --------------------------------------------------------------------
+    def replace_frozen(self, frozen: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]) -> None:
+        """cluster anchor -> segment -> (T_map_odom, (n, 4, 4) T_map_keyframe), all at once."""
+        with self.transaction():
+            self.db.execute("DELETE FROM frozen")
+            self.db.executemany("INSERT INTO frozen VALUES (?, ?, ?, ?)", [
+                (seg, anchor, np.asarray(T, np.float64).tobytes(), np.asarray(P, np.float64).tobytes())
+                for anchor, segs in frozen.items() for seg, (T, P) in segs.items()])
+
+    def frozen(self) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+        out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+        for seg, anchor, T, P in self.db.execute(
+                "SELECT segment_id, anchor, T_map_odom, poses FROM frozen ORDER BY segment_id"):
+            out.setdefault(anchor, {})[seg] = (np.frombuffer(T, np.float64).reshape(4, 4).copy(),
+                                               np.frombuffer(P, np.float64).reshape(-1, 4, 4).copy())
+        return out
