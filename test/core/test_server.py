@@ -320,6 +320,25 @@ def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
 
 
+def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_they_grow(offline):
+    segs, ref = offline
+    srv = MergeServer(ServerConfig())
+    held_back = segs["A"].keyframes[-1]
+    for kf in _all_keyframes(segs):
+        if kf is not held_back:
+            srv.add_keyframe(kf)
+    assert srv.update().stats["pairs_matching"] == 6  # every pair of A, B, C, D is new
+    assert srv.update().stats["pairs_matching"] == 0  # nothing grew: matchers dropped
+    srv.add_keyframe(held_back)
+    r = srv.update()
+    assert r.stats["pairs_matching"] == 3  # A's pairs, matched afresh
+    assert r.clusters == ref.clusters
+    assert [(o.seg_a, o.seg_b, o.direction, o.num_matches, o.status) for o in r.overlaps] == \
+        [(o.seg_a, o.seg_b, o.direction, o.num_matches, o.status) for o in ref.overlaps]
+    for s in "BC":
+        np.testing.assert_allclose(r.T_map_odom[s], ref.T_map_odom[s], atol=1e-3)
+
+
 def test_config_file_mirrors_the_defaults():
     cfg = load_yaml(ServerConfig, ROOT / "config" / "server.yaml")
     assert cfg == ServerConfig()

@@ -441,18 +441,31 @@ class MergeServer:
         return sorted(s for s, seg in self._segments.items() if seg.n > 0)
 
     def _grow_pairs(self, segs: list[str]) -> None:
+        """Sequence matching of every pair of segments with a new keyframe since the previous
+        update. Matchers live only while one of their segments grows: a settled pair keeps
+        just its hypotheses (if any), so the memory of the pairs is that of the growing
+        segments', not the square of all segments; a pair whose segment grows again is
+        matched afresh (the same costs, all recomputed)."""
         L = self.config.lcd.sequence_length
         ready = [s for s in segs if self._segments[s].n >= L]
+        grew = {s for s in ready if self._segments[s].n != self._n_at_update.get(s)}
         for ai, a in enumerate(ready):
             A = self._segments[a]
             for b in ready[ai + 1:]:
+                if a not in grew and b not in grew:
+                    continue
                 B = self._segments[b]
                 m = self._matchers.get((a, b))
                 if m is None:
                     m = self._matchers[(a, b)] = PairMatcher(a, b, self.config.lcd)
                 if m.grow(A.desc[: A.n], B.desc[: B.n]):
-                    self._hypotheses[(a, b)] = m.hypotheses(A.T[: A.n, :3, 3], B.T[: B.n, :3, 3],
-                                                            A.dist[: A.n], B.dist[: B.n])
+                    hyps = m.hypotheses(A.T[: A.n, :3, 3], B.T[: B.n, :3, 3], A.dist[: A.n], B.dist[: B.n])
+                    if hyps:
+                        self._hypotheses[(a, b)] = hyps
+                    else:
+                        self._hypotheses.pop((a, b), None)
+        for pair in [k for k in self._matchers if k[0] not in grew and k[1] not in grew]:
+            del self._matchers[pair]  # settled
 
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
@@ -562,6 +575,7 @@ class MergeServer:
                 by_residual.append(k)
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
         self._freeze_settled(clusters, T_map_odom, poses)
+        self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
         result = self._result(segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                               contradicted, weights)
         self.store.replace_ledger([_record_dict(o) for o in result.overlaps], weights)
@@ -610,7 +624,6 @@ class MergeServer:
         if {a: set(f) for a, f in frozen_now.items()} != {a: set(f) for a, f in self._frozen.items()}:
             self.store.replace_frozen(frozen_now)
         self._frozen = frozen_now
-        self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
 
     def _solve(self, clusters: list[list[str]], live: list[int],
                overlaps: list[tuple[OverlapHypothesis, dict | None, np.ndarray]]):
@@ -705,6 +718,7 @@ class MergeServer:
         stats["closures_accepted"] = sum(c.accepted for c in closures)
         stats["closures_rejected"] = len(closures) - stats["closures_accepted"]
         stats["segments_frozen"] = sum(len(f) for f in self._frozen.values())  # as of the next update
+        stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
         return MergeResult(self._revision, clusters, cluster_of, T_map_odom, poses, stamps, closures,
                            orecs, dict(sorted(weights.items())), dict(sorted(overlap_m.items())), stats,
                            self.needed_geometry())
