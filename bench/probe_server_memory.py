@@ -3,7 +3,7 @@
 The keyframes of ``bench/soak_server.py`` (a simulated dataset looped, every loop
 under new segment names) go into one MergeServer for ``--loops`` loops with an
 update every 100 keyframes; then the iSAM2 states, the pair matchers, the
-hypotheses and registrations, the segments and the store are released one after
+hypotheses, the segments and the store are released one after
 the other, each followed by ``gc.collect()`` and glibc's ``malloc_trim(0)``, and
 the resident memory is printed after each step.
 
@@ -65,8 +65,7 @@ def main() -> int:
         srv._matchers.clear()
         report("without the pair matchers")
         srv._hypotheses.clear()
-        srv._registrations.clear()
-        report("without hypotheses and registrations")
+        report("without the hypotheses")
         srv._segments.clear()
         report("without the segments")
         srv.close()

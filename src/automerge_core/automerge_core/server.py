@@ -262,7 +262,6 @@ class MergeServer:
         self._segments: dict[str, _Segment] = {}
         self._matchers: dict[tuple[str, str], PairMatcher] = {}
         self._hypotheses: dict[tuple[str, str], list[OverlapHypothesis]] = {}
-        self._registrations: dict[str, dict] = self.store.registrations()
         self._geometry: set[tuple[str, int]] = self.store.geometry_keys()
         self._unavailable: set[tuple[str, int]] = {tuple(k) for k in self.store.get_meta("unavailable", [])}
         self._needed: set[tuple[str, int]] = set()
@@ -469,15 +468,15 @@ class MergeServer:
 
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
-        """ICP of two keyframes' sub-maps, cached per keyframe pair and try (memory and store)."""
+        """ICP of two keyframes' sub-maps, cached per keyframe pair and try (in the store only:
+        registrations grow with the overlaps, which grow with the square of the passes)."""
         key = f"pair|{seg_a}|{ia}|{seg_b}|{ib}" + ("|reseeded" if reseeded else "")
-        hit = self._registrations.get(key)
+        hit = self.store.get_registration(key)
         if hit is None:
             T, fit, rmse = icp_point_to_plane(self.store.get_geometry(seg_b, ib),
                                               self.store.get_geometry(seg_a, ia), T_init,
                                               self.config.registration)
             hit = {"T": T.tolist(), "fitness": fit, "rmse_m": rmse if np.isfinite(rmse) else None}
-            self._registrations[key] = hit
             self.store.put_registration(key, hit)
         rmse = float("inf") if hit["rmse_m"] is None else float(hit["rmse_m"])
         return np.asarray(hit["T"]), float(hit["fitness"]), rmse
@@ -491,7 +490,7 @@ class MergeServer:
         # the final poses do not depend on when updates ran; pair ICPs stay cached.
         pairs = verify_pairs_of(h.idx_a, h.idx_b, rcfg.num_verify_pairs)
         key = _overlap_key(h, pairs)
-        reg = self._registrations.get(key)
+        reg = self.store.get_registration(key)
         if reg is not None:
             return reg, T_rough, pairs
         wanted = [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
@@ -512,7 +511,6 @@ class MergeServer:
         reg = {"T_a_b": res.T_a_b.tolist(), "fitness": res.fitness,
                "rmse_m": res.rmse_m if np.isfinite(res.rmse_m) else None,
                "accepted": res.accepted, "reason": res.reason}
-        self._registrations[key] = reg
         self.store.put_registration(key, reg)
         if not self.config.store.keep_geometry:
             self.store.drop_geometry(wanted)

@@ -142,6 +142,10 @@ class KeyframeStore:
     def put_registration(self, key: str, value: dict) -> None:
         self.db.execute("INSERT OR REPLACE INTO registrations VALUES (?, ?)", (key, json.dumps(value)))
 
+    def get_registration(self, key: str) -> dict | None:
+        row = self.db.execute("SELECT value FROM registrations WHERE key = ?", (key,)).fetchone()
+        return None if row is None else json.loads(row[0])
+
     def registrations(self) -> dict[str, dict]:
         return {k: json.loads(v) for k, v in self.db.execute("SELECT key, value FROM registrations")}
 
