@@ -15,8 +15,9 @@ log = logging.getLogger(__name__)
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sim", type=Path, action="append", default=[],
                         help="simulator output directory to evaluate on (repeatable)")
-    parser.add_argument("--simulate", action="append", default=[], metavar="PRESET:SEED:LIDAR",
-                        help="simulate the evaluation sub-maps directly, e.g. demo:99:hdl64 (repeatable)")
+    parser.add_argument("--simulate", action="append", default=[], metavar="PRESET:SEED:LIDAR[:drift]",
+                        help="simulate the evaluation sub-maps directly, e.g. demo:99:hdl64 (repeatable; "
+                             "':drift': with odometry-like pose errors)")
     parser.add_argument("--cache", type=Path, default=None, help="cache of simulated sub-map sets")
     parser.add_argument("--kitti", type=Path, default=None,
                         help="KITTI root with <seq>/velodyne/*.bin (e.g. ../shared/data/kitti_mini)")

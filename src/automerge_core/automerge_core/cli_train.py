@@ -17,9 +17,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("data", nargs="*", type=Path,
                         help="simulator output directories (`automerge sim --out DIR`); several "
                              "LiDAR models of one city are matched as the same world")
-    parser.add_argument("--simulate", action="append", default=[], metavar="PRESET:SEED:LIDAR",
+    parser.add_argument("--simulate", action="append", default=[], metavar="PRESET:SEED:LIDAR[:drift]",
                         help="simulate sub-maps directly (no bags; every scan_stride-th sweep), "
-                             "e.g. demo:1:vlp16 (repeatable)")
+                             "e.g. demo:1:vlp16 (repeatable); ':drift' accumulates the sweeps with "
+                             "odometry-like pose errors, as the agent's sub-maps are")
     parser.add_argument("--cache", type=Path, default=None,
                         help="directory keeping simulated sub-map sets (.npz) between runs")
     parser.add_argument("--out", type=Path, required=True,
@@ -74,18 +75,22 @@ def run(args: argparse.Namespace) -> int:
 
 
 def simulated_set(spec: str, cache: Path | None):
-    """The sub-map set of a PRESET:SEED:LIDAR spec, simulated or read from the cache."""
-    from automerge_core.descriptor.dataset import SubmapSet, simulate_submaps
+    """The sub-map set of a PRESET:SEED:LIDAR[:drift] spec, simulated or read from the cache
+    (``drift``: sweeps accumulated with odometry-like pose errors, dataset.ODOMETRY_DRIFT)."""
+    from automerge_core.descriptor.dataset import ODOMETRY_DRIFT, SubmapConfig, SubmapSet, simulate_submaps
 
     try:
-        preset, seed, lidar = spec.split(":")
+        preset, seed, lidar, *rest = spec.split(":")
         seed_i = int(seed)
+        if rest not in ([], ["drift"]):
+            raise ValueError
     except ValueError:
-        raise ConfigError(f"bad --simulate spec {spec!r}; expected PRESET:SEED:LIDAR") from None
-    path = cache / f"{preset}_{seed_i}_{lidar}.npz" if cache else None
+        raise ConfigError(f"bad --simulate spec {spec!r}; expected PRESET:SEED:LIDAR[:drift]") from None
+    suffix = "_drift" if rest else ""
+    path = cache / f"{preset}_{seed_i}_{lidar}{suffix}.npz" if cache else None
     if path is not None and path.is_file():
         return SubmapSet.load(path)
-    data = simulate_submaps(preset, seed_i, lidar)
+    data = simulate_submaps(preset, seed_i, lidar, SubmapConfig(**ODOMETRY_DRIFT) if rest else None)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         data.save(path)

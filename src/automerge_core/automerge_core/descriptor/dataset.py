@@ -46,6 +46,13 @@ class SubmapConfig:
     voxel_m: voxel size of the accumulated map and of the sub-maps [m].
     scan_stride: use every n-th scan of a segment.
     max_scan_range_m: points of a scan farther than this are dropped [m].
+    drift_tilt_deg, drift_yaw_deg, drift_z_m: odometry-like pose errors of the
+        sweeps (:func:`simulate_submaps` only; 0: exact poses). Each sweep is
+        accumulated with a roll/pitch, yaw and vertical error drawn from a
+        stationary random process (Ornstein-Uhlenbeck along the path) of these
+        standard deviations and correlation length ``drift_length_m``, as an
+        odometry held level by gravity drifts, so sub-maps are blurred the way
+        the agent's are (the keyframe poses stay exact).
     """
 
     spacing_m: float = 5.0
@@ -53,6 +60,34 @@ class SubmapConfig:
     voxel_m: float = 0.5
     scan_stride: int = 4
     max_scan_range_m: float = 80.0
+    drift_tilt_deg: float = 0.0
+    drift_yaw_deg: float = 0.0
+    drift_z_m: float = 0.0
+    drift_length_m: float = 30.0
+
+
+# KISS-ICP on the simulated VLP-16 drives (bench/eval_place_agent.py, demo seed 1): rotation
+# error 1.8 deg median over 50 m, 0.7 m vertically, sub-map ground 0.55-0.62 m about a plane
+ODOMETRY_DRIFT = {"drift_tilt_deg": 1.0, "drift_yaw_deg": 0.5, "drift_z_m": 0.4}
+
+
+def _drift_poses(path_m: np.ndarray, cfg: SubmapConfig,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """(n, 4, 4) rotation errors (right-multiplied: about the sensor) and (n,) vertical
+    errors [m] at the sweeps' path distances: an Ornstein-Uhlenbeck process per axis."""
+    from scipy.spatial.transform import Rotation
+
+    sig = np.array([np.deg2rad(cfg.drift_tilt_deg)] * 2 + [np.deg2rad(cfg.drift_yaw_deg), cfg.drift_z_m])
+    x = rng.normal(size=4) * sig
+    out = np.zeros((len(path_m), 4))
+    for k in range(len(path_m)):
+        if k:
+            a = np.exp(-max(path_m[k] - path_m[k - 1], 0.0) / cfg.drift_length_m)
+            x = a * x + np.sqrt(1 - a * a) * sig * rng.normal(size=4)
+        out[k] = x
+    D = np.tile(np.eye(4), (len(path_m), 1, 1))
+    D[:, :3, :3] = Rotation.from_euler("xyz", out[:, :3]).as_matrix()
+    return D, out[:, 3]
 
 
 def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
@@ -284,9 +319,18 @@ def simulate_submaps(
         times = scen.scan_times(i, model)
         chunks: list[np.ndarray] = []
         merged = np.zeros((0, 3), dtype=np.float32)
-        for k in range(0, len(times), cfg.scan_stride):
+        sweeps = range(0, len(times), cfg.scan_stride)
+        drifting = cfg.drift_tilt_deg > 0 or cfg.drift_yaw_deg > 0 or cfg.drift_z_m > 0
+        if drifting:
+            xyz = traj.poses(times[list(sweeps)])[:, :3, 3]
+            path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+            D, dz = _drift_poses(path, cfg, np.random.default_rng([seed, 5, i]))
+        for n, k in enumerate(sweeps):
             T_cols = traj.poses(times[k] + col_times)
             sweep = caster.cast(T_cols, np.random.default_rng([seed, 3, i, k]))
+            if drifting:  # cast from the true poses, accumulated with the erring ones
+                T_cols = T_cols @ D[n]
+                T_cols[:, 2, 3] += dz[n]
             pts = np.asarray(sweep.points, dtype=np.float64)
             t = np.asarray(sweep.time, dtype=np.float64)
             keep = np.linalg.norm(pts, axis=1) < cfg.max_scan_range_m
