@@ -267,6 +267,26 @@ def test_shipped_fused_model_recognizes_held_out_places() -> None:
         assert fused["recall_at_1_by_yaw"][yaw] >= sc["recall_at_1_by_yaw"][yaw]
 
 
+def test_drift_sets_blur_the_ground_as_odometry_does_and_keep_the_keyframe_poses() -> None:
+    """PRESET:SEED:LIDAR:drift: the sweeps are cast from the true poses but accumulated with
+    odometry-like errors, so the ground near a keyframe thickens; keyframes stay exact."""
+    from automerge_core.descriptor.dataset import ODOMETRY_DRIFT, SubmapConfig, simulate_submaps
+
+    def ground_band_std(cloud: np.ndarray) -> float:
+        near = cloud[np.hypot(cloud[:, 0], cloud[:, 1]) < 15.0]
+        low = near[near[:, 2] < np.percentile(near[:, 2], 5) + 1.0]
+        return float(low[:, 2].std())
+
+    kw = dict(segments=["seg_00"], progress=False)
+    exact = simulate_submaps("tiny", 5, "vlp16", SubmapConfig(scan_stride=8), **kw)
+    drift = simulate_submaps("tiny", 5, "vlp16", SubmapConfig(scan_stride=8, **ODOMETRY_DRIFT), **kw)
+    np.testing.assert_array_equal(drift.T_world_keyframe, exact.T_world_keyframe)
+    every = range(0, len(exact), 4)
+    s_exact = np.median([ground_band_std(exact.cloud(i)) for i in every])
+    s_drift = np.median([ground_band_std(drift.cloud(i)) for i in every])
+    assert s_drift > 1.5 * s_exact, (s_exact, s_drift)
+
+
 def test_network_model_id_names_the_weights(random_weights, tmp_path) -> None:
     """Messages carry name@digest: two trainings of "fused" are never compared."""
     a = get_descriptor("fused", weights=random_weights)
