@@ -284,8 +284,7 @@ def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when
         offline, monkeypatch, tmp_path):
     """Cluster A-B-C with at most 2 optimized segments: once settled (unchanged over an
     update), the two oldest are frozen and C is solved against them, in the same place;
-    a restarted server keeps them frozen; a keyframe more for a frozen segment solves the
-    cluster whole again."""
+    a restarted server keeps them frozen; a keyframe more for a frozen segment thaws it."""
     segs, ref = offline
     fixed_seen: list = []
     _spy_on_graphs(monkeypatch, fixed_seen)
@@ -314,7 +313,7 @@ def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when
     np.testing.assert_array_equal(r.poses[frozen], before)  # constants while frozen
     srv.add_keyframe(held_back[frozen])
     r = srv.update()
-    assert fixed_seen[-1] == [] and r.clusters == ref.clusters  # thawed: solved whole
+    assert fixed_seen[-1] == [order[1]] and r.clusters == ref.clusters  # it thawed, alone
     assert len(r.poses[frozen]) == len(segs[frozen].keyframes)
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5

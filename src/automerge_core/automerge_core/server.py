@@ -95,8 +95,8 @@ class ServerConfig:
         elimination there, so jointly the pose graph's memory grows with the square
         of the passes; frozen, it stays that of this many. Overlaps between frozen
         segments are still checked against their poses. A frozen segment thaws
-        (its cluster is solved whole again) when it grows or leaves the cluster,
-        or the cluster's anchor changes. The frozen poses are stored, so a
+        when it grows or leaves the cluster, and all of them when the cluster's
+        anchor (its map frame) changes. The frozen poses are stored, so a
         restarted server keeps them.
     """
 
@@ -594,11 +594,9 @@ class MergeServer:
                 if seg in live_w and w >= self.config.ambiguity_ratio * live_w[seg]}
 
     def _frozen_in(self, anchor: str, members: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """The cluster's frozen segments, or none when one of them grew or left it."""
-        frozen = self._frozen.get(anchor, {})
-        if any(s not in members or len(P) != self._segments[s].n for s, (_, P) in frozen.items()):
-            return {}
-        return frozen
+        """The cluster's frozen segments (in its anchor's frame), less those that grew or left."""
+        return {s: (T, P) for s, (T, P) in self._frozen.get(anchor, {}).items()
+                if s in members and len(P) == self._segments[s].n}
 
     def _freeze_settled(self, clusters: list[list[str]], T_map_odom: dict[str, np.ndarray],
                         poses: dict[str, np.ndarray]) -> None:
