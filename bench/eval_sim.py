@@ -4,7 +4,7 @@
     python bench/eval_sim.py --preset demo --seed 1 --work /tmp/eval_demo1 --descriptor fused
 
 Generates the preset (unless WORK already holds it), runs the agent pipeline on
-every bag (keyframes cached in WORK/keyframes.pkl, or keyframes_<descriptor>.pkl
+every bag (keyframes cached in WORK/keyframes.pkl, or keyframes_<model id>.pkl
 for an agent descriptor other than config/agent.yaml's), then the server offline
 (all keyframes, one update) and, with --growth-chunk-m, a growth run: every
 segment revealed in chunks of that length, an update after each stage, the
@@ -29,7 +29,12 @@ from automerge_core.server import MergeServer, ServerConfig
 
 
 def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None) -> dict:
-    cache = work / ("keyframes.pkl" if descriptor is None else f"keyframes_{descriptor}.pkl")
+    if descriptor is None:
+        cache = work / "keyframes.pkl"
+    else:  # named by the model id: other weights, other keyframes
+        from automerge_core.descriptor import get_descriptor
+
+        cache = work / f"keyframes_{get_descriptor(descriptor).model_id}.pkl"
     if cache.exists():
         return pickle.loads(cache.read_bytes())
     if not (work / "ground_truth.json").exists():
