@@ -4,9 +4,9 @@ Everything the server receives is written (and committed) as it arrives:
 keyframes (descriptor blobs, poses, stamps, model), sub-map geometry, the
 cached results of sub-map registrations (the expensive step), the rejection
 counters, the latest closure ledger and weights, and the frozen segments'
-poses (so that a restarted server does not solve a large cluster whole).  A server reopened on
-the same file replays the keyframes and reuses the cached registrations, so
-it reaches the same result without recomputing the ICP.
+poses (so that a restarted server does not solve a large cluster whole). A
+server reopened on the same file replays the keyframes and reuses the cached
+registrations, so it reaches the same result without recomputing the ICP.
 """
 
 from __future__ import annotations
