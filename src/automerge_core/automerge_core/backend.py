@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from automerge_core.clustering import connected_components
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T, make_T
 
@@ -124,25 +125,10 @@ def _ungauged(odom: dict[str, np.ndarray], closures: list[ClosureFactor],
     that no closure ties to a fixed one (such a group would float)."""
     if not fixed:
         return []
-    parent = {s: s for s in odom}
-
-    def root(s: str) -> str:
-        while parent[s] != s:
-            parent[s] = parent[parent[s]]
-            s = parent[s]
-        return s
-
-    tied: set[str] = set()
-    for c in closures:
-        if c.seg_a in fixed or c.seg_b in fixed:
-            tied.add(c.seg_b if c.seg_a in fixed else c.seg_a)
-        else:
-            parent[root(c.seg_a)] = root(c.seg_b)
-    tied_roots = {root(s) for s in tied}
-    first: dict[str, str] = {}
-    for s in sorted(odom):
-        first.setdefault(root(s), s)
-    return [s for r, s in first.items() if r not in tied_roots]
+    links = {(c.seg_a, c.seg_b): 1.0 for c in closures if c.seg_a not in fixed and c.seg_b not in fixed}
+    tied = {c.seg_b if c.seg_a in fixed else c.seg_a for c in closures
+            if (c.seg_a in fixed) != (c.seg_b in fixed)}
+    return [g[0] for g in connected_components(sorted(odom), links) if not tied & set(g)]
 
 
 class _State:
