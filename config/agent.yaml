@@ -22,10 +22,11 @@
       ground_vehicle_motion: true
     gravity:
       mode: auto
-      imu_time_constant_s: 1.0
+      imu_time_constant_s: 10.0
       imu_initial_weight: 3.0
       imu_accel_gate_mps2: 2.0
       imu_gyro_gate_radps: 1.0
+      imu_gyro_tilt: true
       imu_max_age_s: 1.0
       ground_distance_constant_m: 300.0
       ground_min_radius_m: 3.0

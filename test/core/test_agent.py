@@ -300,6 +300,14 @@ def test_tiny_vlp16_with_imu_drift_and_keyframe_spacing(tiny_vlp16):
     drift, G, length = _drift_4dof(stamps, poses, st_gt, T_gt)
     assert length > 100
     assert drift < 0.01, f"VLP-16 + IMU drift {drift:.4f}"
+    # roll/pitch against gravity, once the start's running mean has settled (10 s):
+    # gyro-propagated and held by the accelerometer (ICP's own tilt drifted by 1.2 deg
+    # median here, the accelerometer alone left as much from the suspension's motion)
+    z = np.array([0.0, 0.0, 1.0])
+    up_est = np.array([T[:3, :3].T @ z for T in poses[100:]])
+    up_gt = np.array([T[:3, :3].T @ z for T in G[100:]])
+    tilt_err_deg = np.degrees(np.arccos(np.clip(np.sum(up_est * up_gt, axis=1), -1.0, 1.0)))
+    assert np.median(tilt_err_deg) < 0.5, f"median tilt error {np.median(tilt_err_deg):.2f} deg"
     # keyframe spacing on the ground-truth path
     idx = {int(s): i for i, s in enumerate(st_gt)}
     kp = np.array([T_gt[idx[k.stamp_ns]][:3, 3] for k in kfs])

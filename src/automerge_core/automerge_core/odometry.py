@@ -16,11 +16,16 @@ complementary filter: it rotates the chain's orientation so that a measured
 about a horizontal axis, so yaw is left to KISS-ICP:
 
 - with an IMU (``gravity.mode`` "imu", or "auto" once IMU samples arrive): the
-  median specific force over the scan interval, minus the vehicle acceleration
+  gyro propagates the tilt from scan to scan (``imu_gyro_tilt``; ICP keeps the
+  heading: a 16-beam KISS-ICP's roll and pitch drift by degrees per 100 m), and
+  the median specific force over the scan interval, minus the vehicle acceleration
   (centripetal ``w x v`` from gyro and odometry velocity, along-track from the
-  trend of the last second of odometry speeds), gated to quiet intervals,
-  gain ``max(dt / imu_time_constant_s, 1 / (k + imu_initial_weight))`` for the
-  k-th correction of a segment (a running mean at first). The odometry frame thus becomes
+  trend of the last second of odometry speeds), gated to quiet intervals, pulls it
+  toward gravity with gain ``max(dt / imu_time_constant_s, 1 / (k + imu_initial_weight))``
+  for the k-th correction of a segment (a running mean at first). The time constant
+  is long (10 s) because the suspension's pitch and heave at 1-2 Hz put metres per
+  second squared on the accelerometer that no model here removes; an integral term
+  of the same loop estimates the gyro's bias. The odometry frame thus becomes
   gravity-aligned (z up) within the first scans, and since positions integrate
   corrected rotations the chain's z follows the real height instead of the pitch
   drift of a 16-beam KISS-ICP;
@@ -143,6 +148,9 @@ class GravityConfig:
     imu_accel_gate_mps2: intervals whose compensated specific force (median over the
         interval) differs from g by more than this are not used.
     imu_gyro_gate_radps: intervals rotating faster than this are not used.
+    imu_gyro_tilt: propagate the tilt (roll, pitch) from scan to scan with the gyro rather
+        than with ICP (the heading stays ICP's); the accelerometer then only has to
+        hold the gyro's bias drift.
     imu_max_age_s: in "auto" mode the IMU counts as present while its last sample is
         younger than this (relative to the scan stamp).
     ground_distance_constant_m: travel distance over which the ground constraint pulls
@@ -154,10 +162,11 @@ class GravityConfig:
     """
 
     mode: str = "auto"
-    imu_time_constant_s: float = 1.0
+    imu_time_constant_s: float = 10.0
     imu_initial_weight: float = 3.0
     imu_accel_gate_mps2: float = 2.0
     imu_gyro_gate_radps: float = 1.0
+    imu_gyro_tilt: bool = True
     imu_max_age_s: float = 1.0
     ground_distance_constant_m: float = 300.0
     ground_min_radius_m: float = 3.0
@@ -292,6 +301,25 @@ class _ImuWindow:
     accel: deque = field(default_factory=lambda: deque(maxlen=4000))
     gyro: deque = field(default_factory=lambda: deque(maxlen=4000))
 
+    def rotation_between(self, t0_ns: int, t1_ns: int, bias: np.ndarray) -> np.ndarray | None:
+        """Gyro-integrated rotation (sensor frame at t0 -> at t1), or None without samples."""
+        if not self.stamps_ns:
+            return None
+        st = np.fromiter(self.stamps_ns, dtype=np.int64, count=len(self.stamps_ns))
+        i0, i1 = np.searchsorted(st, t0_ns, side="right"), np.searchsorted(st, t1_ns, side="right")
+        if i1 <= i0 or i0 == 0 and st[0] > t0_ns + int(0.05e9):
+            return None  # no samples in the interval, or the window starts after t0
+        # sample k holds the rate over (st[k-1], st[k]]; the interval's ends are clipped
+        edges = np.r_[t0_ns, st[i0:i1], t1_ns].astype(np.float64)
+        gyro = np.asarray(self.gyro)
+        rates = gyro[np.r_[np.arange(i0, i1), min(i1, len(st) - 1)]] - bias
+        dts = np.diff(edges) * 1e-9
+        R = np.eye(3)
+        for w, d in zip(rates, dts):
+            if d > 0:
+                R = R @ _so3_exp(w * d)
+        return R
+
     def median_between(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
         if not self.stamps_ns:
             return None
@@ -326,8 +354,9 @@ class Odometry:
         self._imu = _ImuWindow()
         self._last_imu_ns: int | None = None
         self.T_odom_sensor = np.eye(4)
-        self.stats: dict[str, int] = {"imu_corrections": 0, "ground_corrections": 0, "failures": 0}
+        self.stats: dict[str, int] = {"gyro_tilts": 0, "imu_corrections": 0, "ground_corrections": 0, "failures": 0}
         self._kiss = None
+        self.gyro_bias_radps = np.zeros(3)  # estimated by the tilt loop; a property of the IMU, kept over resets
         self._reset_state()
 
     # ------------------------------------------------------------------ state
@@ -451,7 +480,7 @@ class Odometry:
             T[:3, :3] = T_prev[:3, :3] @ delta[:3, :3]
             T[:3, 3] = T_prev[:3, 3] + T_prev[:3, :3] @ t
             step = float(np.linalg.norm(t))
-        T = self._correct_tilt(T, frame, stamp, dt, delta, step, new_segment)
+        T = self._correct_tilt(T, frame, stamp, dt, delta, step, new_segment, int(round(-offset_s * 1e9)))
         self._chain = T
         # from the mid-sweep frame to the stamp's frame
         if offset_s != 0.0 and period:
@@ -472,6 +501,24 @@ class Odometry:
         return OdometryResult(T_odom_sensor=T_stamp.copy(), points=frame, new_segment=new_segment, step_m=step)
 
     # ------------------------------------------------------------------ gravity
+    def _gyro_tilt(self, T: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray:
+        """The chain's tilt propagated with the gyro instead of ICP; its heading stays ICP's.
+
+        Sparse scans constrain roll and pitch poorly (a 16-beam KISS-ICP drifts by
+        degrees per 100 m, and the accelerometer pull then lags behind by drift rate
+        times its time constant); a gyro's tilt over one scan interval errs by its
+        bias times 0.1 s. The accelerometer correction that follows bounds that drift.
+        """
+        dR = self._imu.rotation_between(t0_ns, t1_ns, self.gyro_bias_radps)
+        if dR is None:
+            return T
+        R_gyro = self._chain[:3, :3] @ dR
+        up_gyro_s = R_gyro.T @ np.array([0.0, 0.0, 1.0])  # world up, as the gyro says, in the sensor frame
+        out = T.copy()
+        out[:3, :3] = _tilt_correction(T[:3, :3] @ up_gyro_s, np.array([0.0, 0.0, 1.0]), 1.0) @ T[:3, :3]
+        self.stats["gyro_tilts"] += 1
+        return out
+
     def _correct_tilt(
         self,
         T: np.ndarray,
@@ -481,13 +528,16 @@ class Odometry:
         delta: np.ndarray,
         step: float,
         new_segment: bool,
+        mid_offset_ns: int = 0,
     ) -> np.ndarray:
         g = self.gravity
         if g.mode == "none":
             return T
-        R = T[:3, :3]
         if self._imu_active(stamp):
             t0 = self._prev_stamp_ns if self._prev_stamp_ns is not None else stamp - int(0.5e9)
+            if g.imu_gyro_tilt and not new_segment:
+                T = self._gyro_tilt(T, t0 + mid_offset_ns, stamp + mid_offset_ns)
+            R = T[:3, :3]
             m = self._imu.median_between(t0, stamp)
             if m is None:
                 return T
@@ -522,10 +572,16 @@ class Odometry:
             gain = max(min(1.0, dt / g.imu_time_constant_s), 1.0 / (self._imu_count + g.imu_initial_weight))
             out = T.copy()
             out[:3, :3] = _tilt_correction(R @ up, np.array([0.0, 0.0, 1.0]), gain) @ R
+            if g.imu_gyro_tilt and gain <= dt / g.imu_time_constant_s:
+                # integral term (a PI loop, critically damped): the persistent part of
+                # the error is the gyro's bias, which the tilt propagation then removes
+                err_s = R.T @ _so3_log(_tilt_correction(R @ up, np.array([0.0, 0.0, 1.0]), 1.0))
+                self.gyro_bias_radps -= err_s * dt / (4.0 * g.imu_time_constant_s**2)
             self.stats["imu_corrections"] += 1
             return out
         if g.mode == "imu":
             return T
+        R = T[:3, :3]
         # ground-vehicle constraint (level terrain on average)
         n = fit_ground_normal(
             frame,
