@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from automerge_core.errors import ConfigError
 from automerge_core.geometry import make_T, transform_points
 from automerge_core.io.kitti import read_kitti_sequence
 from automerge_core.odometry import (
@@ -98,41 +99,65 @@ def _pitch_deg(R: np.ndarray) -> float:
     return float(np.degrees(np.arcsin(-R[2, 0])))
 
 
-def test_imu_gravity_fixes_tilt(kitti00):
-    """The chain's frame becomes gravity-aligned: with the KITTI scans seen by a sensor
-    mounted pitched by 3 deg, the IMU makes the chain read that pitch (KISS-ICP alone,
-    starting at identity, cannot)."""
+_MOUNT_PITCH = Rotation.from_euler("y", 3.0, degrees=True).as_matrix()  # T_level_tilted
+
+
+def _run_tilted_mount(kitti00, gravity: GravityConfig, R_imu_sensor: np.ndarray = np.eye(3)) -> np.ndarray:
+    """Last chain pose of the KITTI scans seen by a sensor mounted pitched by 3 deg, with
+    IMU samples of the true motion (in an IMU frame turned by ``R_imu_sensor``)."""
     rng = np.random.default_rng(2)
-    M = Rotation.from_euler("y", 3.0, degrees=True).as_matrix()  # mount: T_level_tilted
+    M = _MOUNT_PITCH
     # specific force of the true motion: world acceleration (of a quadratic fit to the
     # ground-truth positions over the second; second differences are too noisy) plus
     # gravity, in the tilted sensor frame
     p = np.array([T[:3, 3] for _, T in kitti00])
     t = np.array([s.stamp_ns for s, _ in kitti00]) * 1e-9
     acc = np.tile(2.0 * np.polyfit(t, p, 2)[0], (len(t), 1))
-    out = {}
-    for mode in ("none", "imu"):
-        # one second of data: the start frame must not outweigh the few IMU intervals
-        od = Odometry(OdometryConfig(), GravityConfig(mode=mode, imu_initial_weight=0.0))
-        for k, (scan, T_gt) in enumerate(kitti00):
-            f_sensor = M.T @ T_gt[:3, :3].T @ (acc[k] + np.array([0.0, 0.0, GRAVITY_MPS2]))
-            for j in range(10):
-                od.add_imu(
-                    ImuSample(
-                        stamp_ns=scan.stamp_ns - 100_000_000 + (j + 1) * 10_000_000,
-                        linear_acceleration=f_sensor + rng.normal(0, 0.05, 3),
-                        angular_velocity=np.zeros(3),
-                    )
+    od = Odometry(OdometryConfig(), gravity)
+    for k, (scan, T_gt) in enumerate(kitti00):
+        f_sensor = M.T @ T_gt[:3, :3].T @ (acc[k] + np.array([0.0, 0.0, GRAVITY_MPS2]))
+        for j in range(10):
+            od.add_imu(
+                ImuSample(
+                    stamp_ns=scan.stamp_ns - 100_000_000 + (j + 1) * 10_000_000,
+                    linear_acceleration=R_imu_sensor @ (f_sensor + rng.normal(0, 0.05, 3)),
+                    angular_velocity=np.zeros(3),
                 )
-            T = od.register(Scan(scan.stamp_ns, scan.points @ M)).T_odom_sensor  # points in tilted frame
-        out[mode] = T
+            )
+        T = od.register(Scan(scan.stamp_ns, scan.points @ M)).T_odom_sensor  # points in tilted frame
+    return T
+
+
+def test_imu_gravity_fixes_tilt(kitti00):
+    """The chain's frame becomes gravity-aligned: with the KITTI scans seen by a sensor
+    mounted pitched by 3 deg, the IMU makes the chain read that pitch (KISS-ICP alone,
+    starting at identity, cannot)."""
+    # one second of data: the start frame must not outweigh the few IMU intervals
+    out = {mode: _run_tilted_mount(kitti00, GravityConfig(mode=mode, imu_initial_weight=0.0))
+           for mode in ("none", "imu")}
     T_gt = kitti00[-1][1]
-    expect_imu = _pitch_deg(T_gt[:3, :3] @ M)
+    expect_imu = _pitch_deg(T_gt[:3, :3] @ _MOUNT_PITCH)
     assert abs(_pitch_deg(out["none"][:3, :3]) - _pitch_deg(T_gt[:3, :3])) < 0.5
     # one second of data: the acceleration estimate (speed trend over 0.5-1 s of
     # noisy ICP speeds) leaves about a degree
     assert abs(_pitch_deg(out["imu"][:3, :3]) - expect_imu) < 1.5
     # (z over a whole drive: test_agent.py's simulator drift test)
+
+
+def test_imu_rotation_brings_the_samples_into_the_sensor_frame(kitti00):
+    """An IMU whose axes are turned half round (yaw 180 deg) against the point cloud's:
+    with ``imu_rotation_rpy_deg`` the chain is the one of an IMU in the sensor frame;
+    without it, gravity seems tilted the other way."""
+    turned = Rotation.from_euler("z", 180.0, degrees=True).as_matrix()  # R_imu_sensor
+    ref = _run_tilted_mount(kitti00, GravityConfig(mode="imu", imu_initial_weight=0.0))
+    fixed = _run_tilted_mount(
+        kitti00, GravityConfig(mode="imu", imu_initial_weight=0.0, imu_rotation_rpy_deg=(0.0, 0.0, 180.0)), turned)
+    wrong = _run_tilted_mount(kitti00, GravityConfig(mode="imu", imu_initial_weight=0.0), turned)
+    assert np.allclose(fixed, ref, atol=1e-6)
+    expect = _pitch_deg(kitti00[-1][1][:3, :3] @ _MOUNT_PITCH)
+    assert abs(_pitch_deg(wrong[:3, :3]) - expect) > 4.0
+    with pytest.raises(ConfigError):
+        GravityConfig(imu_rotation_rpy_deg=(0.0, float("nan"), 0.0)).validate()
 
 
 def test_ground_constraint_pulls_tilt_back_to_the_start(kitti00):

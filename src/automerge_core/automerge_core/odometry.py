@@ -151,6 +151,9 @@ class GravityConfig:
     imu_gyro_tilt: propagate the tilt (roll, pitch) from scan to scan with the gyro rather
         than with ICP (the heading stays ICP's); the accelerometer then only has to
         hold the gyro's bias drift.
+    imu_rotation_rpy_deg: orientation of the IMU's axes in the sensor (point cloud) frame,
+        roll/pitch/yaw about x, y, z [deg]: samples are rotated into the sensor frame
+        (the lever arm is neglected). Zero when the driver reports both in one frame.
     imu_max_age_s: in "auto" mode the IMU counts as present while its last sample is
         younger than this (relative to the scan stamp).
     ground_distance_constant_m: travel distance over which the ground constraint pulls
@@ -167,6 +170,7 @@ class GravityConfig:
     imu_accel_gate_mps2: float = 2.0
     imu_gyro_gate_radps: float = 1.0
     imu_gyro_tilt: bool = True
+    imu_rotation_rpy_deg: tuple[float, float, float] = (0.0, 0.0, 0.0)
     imu_max_age_s: float = 1.0
     ground_distance_constant_m: float = 300.0
     ground_min_radius_m: float = 3.0
@@ -182,6 +186,8 @@ class GravityConfig:
             raise ConfigError("gravity: time/distance constants must be > 0")
         if not 0 <= self.ground_min_radius_m < self.ground_max_radius_m:
             raise ConfigError("gravity: need 0 <= ground_min_radius_m < ground_max_radius_m")
+        if len(self.imu_rotation_rpy_deg) != 3 or not np.all(np.isfinite(self.imu_rotation_rpy_deg)):
+            raise ConfigError("gravity.imu_rotation_rpy_deg must be three finite angles [deg]")
 
 
 @dataclass
@@ -352,6 +358,8 @@ class Odometry:
         self.config.validate()
         self.gravity.validate()
         self._imu = _ImuWindow()
+        rpy = self.gravity.imu_rotation_rpy_deg
+        self._R_sensor_imu = Rotation.from_euler("xyz", rpy, degrees=True).as_matrix() if any(rpy) else None
         self._last_imu_ns: int | None = None
         self.T_odom_sensor = np.eye(4)
         self.stats: dict[str, int] = {"gyro_tilts": 0, "imu_corrections": 0, "ground_corrections": 0, "failures": 0}
@@ -397,11 +405,13 @@ class Odometry:
 
     # ------------------------------------------------------------------ inputs
     def add_imu(self, sample: ImuSample) -> None:
-        """Buffer one IMU sample (IMU frame = sensor frame)."""
+        """Buffer one IMU sample (in the IMU frame; see ``gravity.imu_rotation_rpy_deg``)."""
         acc = np.asarray(sample.linear_acceleration, dtype=np.float64).reshape(3)
         gyr = np.asarray(sample.angular_velocity, dtype=np.float64).reshape(3)
         if not (np.all(np.isfinite(acc)) and np.all(np.isfinite(gyr))):
             return
+        if self._R_sensor_imu is not None:
+            acc, gyr = self._R_sensor_imu @ acc, self._R_sensor_imu @ gyr
         self._imu.stamps_ns.append(int(sample.stamp_ns))
         self._imu.accel.append(acc)
         self._imu.gyro.append(gyr)

@@ -32,7 +32,7 @@ class Scan:
 @dataclass
 class ImuSample:
     """One IMU reading in the IMU frame (taken equal to the LiDAR frame unless
-    a T_sensor_imu extrinsic is configured).
+    ``gravity.imu_rotation_rpy_deg`` of the agent's config says otherwise).
 
     linear_acceleration: (3,) specific force [m/s^2] (reads +9.81 up at rest).
     angular_velocity: (3,) [rad/s].
