@@ -12,7 +12,8 @@ Runs the agent's odometry (config/agent.yaml's `odometry` and `gravity`, with
 - over every 50 m of path: the relative rotation error, its tilt part and the
   vertical error of the relative translation (what a sub-map of +-50 m sees);
 - end-point drift: the last position's error after aligning the first poses by
-  position and yaw, in % of the path length.
+  position and yaw, in % of the path length;
+- ATE: RMSE of all scan positions after one rigid alignment, and its vertical part.
 
 The first `--skip` scans (the start's running mean, 10 s) are left out. Prints
 per segment and the median over all.
@@ -29,6 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from automerge_core.agent import AgentConfig
 from automerge_core.config import load_yaml
+from automerge_core.eval.metrics import rigid_align
 from automerge_core.io.rosbag import iter_sensor_data
 from automerge_core.odometry import Odometry
 from automerge_core.types import Scan
@@ -73,6 +75,14 @@ def end_point_drift_pct(P: np.ndarray, G: np.ndarray) -> float:
     return float(100.0 * np.linalg.norm(end - G[-1, :3, 3]) / length)
 
 
+def ate_m(P: np.ndarray, G: np.ndarray) -> tuple[float, float]:
+    """(ATE RMSE, its vertical RMSE) [m] of the positions after a rigid alignment."""
+    p, q = P[:, :3, 3], G[:, :3, 3]
+    A = rigid_align(p, q)
+    err = p @ A[:3, :3].T + A[:3, 3] - q
+    return float(np.sqrt(np.mean(np.sum(err**2, axis=1)))), float(np.sqrt(np.mean(err[:, 2] ** 2)))
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                  epilog=__doc__.split("\n", 2)[2], formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -98,7 +108,7 @@ def main() -> int:
     gt = load_ground_truth(args.work)
     names = args.segments.split(",") if args.segments else sorted(gt.segments)
     total: dict[str, list[np.ndarray]] = {}
-    print(f"{'segment':>10} {'scans':>6} {'tilt med':>9} {'p90':>6} {'50m rot':>8} {'tilt':>6} {'p90':>6} {'dz m':>6} {'drift %':>8}")
+    print(f"{'segment':>10} {'scans':>6} {'tilt med':>9} {'p90':>6} {'50m rot':>8} {'tilt':>6} {'p90':>6} {'dz m':>6} {'drift %':>8} {'ATE m':>6} {'ATE z':>6}")
     for name in names:
         st, T_gt = gt.poses(name)
         odo = Odometry(cfg.odometry, cfg.gravity)
@@ -117,11 +127,12 @@ def main() -> int:
         P, G = np.array(P), np.array(G)
         e = tilt_errors(P, G, args.skip)
         drift = end_point_drift_pct(P, G)
+        ate, ate_z = ate_m(P, G)
         for k, v in e.items():
             total.setdefault(k, []).append(v)
         print(f"{name:>10} {len(P):6d} {np.median(e['abs_tilt_deg']):9.2f} {np.percentile(e['abs_tilt_deg'], 90):6.2f} "
               f"{np.median(e['rot_deg']):8.2f} {np.median(e['tilt_deg']):6.2f} {np.percentile(e['tilt_deg'], 90):6.2f} "
-              f"{np.median(e['dz_m']):6.2f} {drift:8.2f}")
+              f"{np.median(e['dz_m']):6.2f} {drift:8.2f} {ate:6.2f} {ate_z:6.2f}")
     a = {k: np.concatenate(v) for k, v in total.items()}
     print(f"{'all':>10} {'':6} {np.median(a['abs_tilt_deg']):9.2f} {np.percentile(a['abs_tilt_deg'], 90):6.2f} "
           f"{np.median(a['rot_deg']):8.2f} {np.median(a['tilt_deg']):6.2f} {np.percentile(a['tilt_deg'], 90):6.2f} "
