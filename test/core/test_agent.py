@@ -301,8 +301,8 @@ def test_tiny_vlp16_with_imu_drift_and_keyframe_spacing(tiny_vlp16):
     assert length > 100
     assert drift < 0.01, f"VLP-16 + IMU drift {drift:.4f}"
     # roll/pitch against gravity, once the start's running mean has settled (10 s):
-    # gyro-propagated and held by the accelerometer (ICP's own tilt drifted by 1.2 deg
-    # median here, the accelerometer alone left as much from the suspension's motion)
+    # gyro-propagated and held by the accelerometer (ICP's tilt pulled by the
+    # accelerometer with a 1 s constant, before, left 1.2 deg median here)
     z = np.array([0.0, 0.0, 1.0])
     up_est = np.array([T[:3, :3].T @ z for T in poses[100:]])
     up_gt = np.array([T[:3, :3].T @ z for T in G[100:]])
