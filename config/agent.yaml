@@ -27,7 +27,7 @@
       imu_accel_gate_mps2: 2.0
       imu_gyro_gate_radps: 1.0
       imu_gyro_tilt: true
-      imu_rotation_rpy_deg: [0.0, 0.0, 0.0]
+      imu_rotation_rpy_deg: [0.0, 0.0, 0.0]  # IMU axes in the point cloud frame [deg]; write floats (180.0): ROS types them
       imu_max_age_s: 1.0
       ground_distance_constant_m: 300.0
       ground_min_radius_m: 3.0
