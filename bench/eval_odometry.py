@@ -26,10 +26,11 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
+import yaml
 from scipy.spatial.transform import Rotation
 
 from automerge_core.agent import AgentConfig
-from automerge_core.config import load_yaml
+from automerge_core.config import flatten, from_dict, load_yaml, to_dict, unflatten
 from automerge_core.eval.metrics import rigid_align
 from automerge_core.io.rosbag import iter_sensor_data
 from automerge_core.odometry import Odometry
@@ -38,12 +39,15 @@ from automerge_core.types import Scan
 _UP = np.array([0.0, 0.0, 1.0])
 
 
-def _set(cfg: AgentConfig, item: str) -> None:
-    path, _, value = item.partition("=")
-    section, _, name = path.partition(".")
-    obj = getattr(cfg, section)
-    kind = type(getattr(obj, name))
-    setattr(obj, name, value.lower() in ("1", "true", "yes") if kind is bool else kind(value))
+def _with_overrides(cfg: AgentConfig, items: list[str]) -> AgentConfig:
+    """``SECTION.NAME=VALUE`` overrides (YAML values), validated like a config file."""
+    flat = flatten(to_dict(cfg))
+    for item in items:
+        key, _, value = item.partition("=")
+        if key not in flat:
+            raise SystemExit(f"--set {item}: no parameter {key!r}")
+        flat[key] = yaml.safe_load(value)
+    return from_dict(AgentConfig, unflatten(flat))
 
 
 def tilt_errors(P: np.ndarray, G: np.ndarray, skip: int, window_m: float = 50.0) -> dict[str, np.ndarray]:
@@ -102,9 +106,7 @@ def main() -> int:
                         "--out", str(args.work)], check=True)
     from automerge_core.sim import load_ground_truth
 
-    cfg = load_yaml(AgentConfig, args.config)
-    for item in args.set:
-        _set(cfg, item)
+    cfg = _with_overrides(load_yaml(AgentConfig, args.config), args.set)
     gt = load_ground_truth(args.work)
     names = args.segments.split(",") if args.segments else sorted(gt.segments)
     total: dict[str, list[np.ndarray]] = {}

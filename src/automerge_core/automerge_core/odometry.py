@@ -319,11 +319,10 @@ class _ImuWindow:
         edges = np.r_[t0_ns, st[i0:i1], t1_ns].astype(np.float64)
         gyro = np.asarray(self.gyro)
         rates = gyro[np.r_[np.arange(i0, i1), min(i1, len(st) - 1)]] - bias
-        dts = np.diff(edges) * 1e-9
+        steps = Rotation.from_rotvec(rates * (np.diff(edges) * 1e-9)[:, None]).as_matrix()
         R = np.eye(3)
-        for w, d in zip(rates, dts):
-            if d > 0:
-                R = R @ _so3_exp(w * d)
+        for dR in steps:
+            R = R @ dR
         return R
 
     def median_between(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
@@ -580,13 +579,13 @@ class Odometry:
             # so its frame becomes gravity-aligned fast without trusting one noisy interval
             self._imu_count += 1
             gain = max(min(1.0, dt / g.imu_time_constant_s), 1.0 / (self._imu_count + g.imu_initial_weight))
+            err_odom = _so3_log(_tilt_correction(R @ up, np.array([0.0, 0.0, 1.0]), 1.0))
             out = T.copy()
-            out[:3, :3] = _tilt_correction(R @ up, np.array([0.0, 0.0, 1.0]), gain) @ R
+            out[:3, :3] = _so3_exp(gain * err_odom) @ R
             if g.imu_gyro_tilt and gain <= dt / g.imu_time_constant_s:
                 # integral term (a PI loop, critically damped): the persistent part of
                 # the error is the gyro's bias, which the tilt propagation then removes
-                err_s = R.T @ _so3_log(_tilt_correction(R @ up, np.array([0.0, 0.0, 1.0]), 1.0))
-                self.gyro_bias_radps -= err_s * dt / (4.0 * g.imu_time_constant_s**2)
+                self.gyro_bias_radps -= (R.T @ err_odom) * dt / (4.0 * g.imu_time_constant_s**2)
             self.stats["imu_corrections"] += 1
             return out
         if g.mode == "imu":
