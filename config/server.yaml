@@ -70,4 +70,5 @@
     ambiguity_ratio: 1.0
     max_factors_per_overlap: 10
     max_graph_overlaps_per_segment: 8
+    max_verified_overlaps_per_segment: 16
     max_optimized_segments: 16

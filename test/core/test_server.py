@@ -341,3 +341,40 @@ def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_th
 def test_config_file_mirrors_the_defaults():
     cfg = load_yaml(ServerConfig, ROOT / "config" / "server.yaml")
     assert cfg == ServerConfig()
+
+
+def test_overlaps_beyond_max_verified_per_segment_are_left_unverified(offline, monkeypatch):
+    """With one verified overlap per segment, the weakest of A-B, A-C, B-C joins two segments
+    that each already hold a heavier accepted one: it is listed as unverified and costs no
+    sub-map ICP; the others are verified as without the cap, online (updates between the
+    keyframes) as offline."""
+    segs, ref = offline
+    weakest = min(ref.weights, key=ref.weights.get)
+    icp_pairs: list = []
+    real_icp = server_mod.icp_point_to_plane
+
+    def counting_icp(src, dst, T0, cfg):
+        icp_pairs.append(1)
+        return real_icp(src, dst, T0, cfg)
+
+    monkeypatch.setattr(server_mod, "icp_point_to_plane", counting_icp)
+    config = ServerConfig(max_verified_overlaps_per_segment=1)
+    r = _run(_all_keyframes(segs), config=config)
+    capped_icps = len(icp_pairs)
+    status = {(o.seg_a, o.seg_b): o for o in r.overlaps}
+    assert status[weakest].status == "unverified" and not status[weakest].accepted
+    assert "heavier accepted overlaps" in status[weakest].reason
+    assert r.clusters == [["A", "B", "C"], ["D"]]
+    for o in ref.overlaps:
+        if (o.seg_a, o.seg_b) != weakest:
+            mine = status[(o.seg_a, o.seg_b)]
+            assert mine.status == o.status
+            np.testing.assert_allclose(mine.T_a_b, o.T_a_b, atol=1e-9)
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+    icp_pairs.clear()
+    _run(_all_keyframes(segs), config=ServerConfig())
+    assert capped_icps < len(icp_pairs)
+    online = _run(_all_keyframes(segs), update_every=7, config=config)
+    assert [(o.seg_a, o.seg_b, o.status) for o in online.overlaps] == \
+        [(o.seg_a, o.seg_b, o.status) for o in r.overlaps]

@@ -87,6 +87,16 @@ class ServerConfig:
         little independent evidence (the 10-minute soak: 621 MB at the end with
         all, 478 MB with 8). Overlaps left out of the graph are still checked
         against the optimized poses (consistency).
+    max_verified_overlaps_per_segment: hypotheses are verified (sub-map ICP) from
+        the heaviest down; one whose two segments both already hold this many
+        accepted, heavier overlaps is left unverified (status "unverified"), since
+        neither could take it into the graph. Every segment's heaviest accepted
+        overlaps are thus always verified, and the set verified is a function of the
+        hypotheses alone (not of when updates ran). Where every pass of a street
+        overlaps every earlier one, verifying them all costs three ICPs per pass
+        pair, the square of the passes (the hour-long soak: updates of 100-200 s);
+        twice max_graph_overlaps_per_segment leaves the consistency checks spare
+        overlaps to compare against. 0: verify all.
     max_optimized_segments: segments a cluster's pose graph optimizes jointly.
         Beyond this many, the oldest settled segments (no new keyframes since the
         previous update) are frozen at their optimized poses, until half this many
@@ -113,6 +123,7 @@ class ServerConfig:
     ambiguity_ratio: float = 1.0
     max_factors_per_overlap: int = 10
     max_graph_overlaps_per_segment: int = 8
+    max_verified_overlaps_per_segment: int = 16
     max_optimized_segments: int = 16
 
     def validate(self) -> None:
@@ -124,6 +135,8 @@ class ServerConfig:
             raise ConfigError("ambiguity_ratio > 0 and max_factors_per_overlap >= 2 required")
         if self.max_graph_overlaps_per_segment < 1:
             raise ConfigError("max_graph_overlaps_per_segment >= 1 required")
+        if self.max_verified_overlaps_per_segment < 0:
+            raise ConfigError("max_verified_overlaps_per_segment >= 0 required (0: verify all)")
         if self.max_optimized_segments < 2:
             raise ConfigError("max_optimized_segments >= 2 required")
 
@@ -132,8 +145,8 @@ class ServerConfig:
 class ClosureRecord:
     """One candidate loop closure (a matched keyframe pair of an overlap hypothesis).
 
-    status: "accepted", "pending_geometry", "rejected_registration" or
-    "contradicted"; reason: why it is not accepted ("" when it is).
+    status: "accepted", "pending_geometry", "rejected_registration",
+    "contradicted" or "unverified"; reason: why it is not accepted ("" when it is).
     """
 
     seg_a: str
@@ -525,11 +538,7 @@ class MergeServer:
         self._grow_pairs(segs)
         self._needed = set()
         ccfg = self.config.clustering
-        overlaps: list[tuple[OverlapHypothesis, dict | None, np.ndarray]] = []
-        for pair in sorted(self._hypotheses):
-            for h in self._hypotheses[pair]:
-                reg, T_rough, _ = self._verify(h)
-                overlaps.append((h, reg, T_rough))
+        overlaps = self._verified([h for pair in sorted(self._hypotheses) for h in self._hypotheses[pair]])
         accepted = [k for k, (h, reg, _) in enumerate(overlaps) if reg is not None and reg["accepted"]]
         contradicted: dict[int, str] = {}
         by_residual: list[int] = []  # the contradicted ones the optimized graphs disagree with
@@ -578,6 +587,28 @@ class MergeServer:
                               contradicted, weights)
         self.store.replace_ledger([_record_dict(o) for o in result.overlaps], weights)
         return result
+
+    def _verified(self, hyps: list[OverlapHypothesis]) -> list[tuple[OverlapHypothesis, dict | None, np.ndarray]]:
+        """(hypothesis, registration or None, T_rough) in the order given; registration
+        {"unverified": True, ...} for those max_verified_overlaps_per_segment leaves out."""
+        ccfg, cap = self.config.clustering, self.config.max_verified_overlaps_per_segment
+        out: list = [None] * len(hyps)
+        held: dict[str, int] = {}  # accepted overlaps per segment so far, heaviest first
+        order = sorted(range(len(hyps)), key=lambda k: (-overlap_weight(hyps[k].length_m,
+                                                                        hyps[k].feature_distance, ccfg), k))
+        for k in order:
+            h = hyps[k]
+            if cap and held.get(h.seg_a, 0) >= cap and held.get(h.seg_b, 0) >= cap:
+                A, B = self._segments[h.seg_a], self._segments[h.seg_b]
+                T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, self.config.registration)
+                out[k] = (h, _UNVERIFIED, T_rough)
+                continue
+            reg, T_rough, _ = self._verify(h)
+            out[k] = (h, reg, T_rough)
+            if reg is not None and reg["accepted"]:
+                for seg in (h.seg_a, h.seg_b):
+                    held[seg] = held.get(seg, 0) + 1
+        return out
 
     def _ambiguous(self, overlaps, live: list[int], contradicted: list[int]) -> set[str]:
         """Segments whose contradicted overlaps weigh >= ambiguity_ratio of their live ones."""
@@ -685,7 +716,12 @@ class MergeServer:
         for k, (h, reg, T_rough) in enumerate(overlaps):
             A, B = self._segments[h.seg_a], self._segments[h.seg_b]
             w = overlap_weight(h.length_m, h.feature_distance, ccfg)
-            if reg is None:
+            if reg is _UNVERIFIED:
+                status, ok = "unverified", False
+                reason = (f"both segments hold {self.config.max_verified_overlaps_per_segment} "
+                          "heavier accepted overlaps")
+                reg = None
+            elif reg is None:
                 status, reason, ok = "pending_geometry", "waiting for sub-map geometry", False
             elif k not in acc:
                 status, reason, ok = "rejected_registration", reg["reason"], False
@@ -722,6 +758,10 @@ class MergeServer:
     def close(self) -> None:
         """Close the store (the server object is unusable afterwards)."""
         self.store.close()
+
+
+# the registration of an overlap left unverified (max_verified_overlaps_per_segment)
+_UNVERIFIED: dict = {"accepted": False, "reason": "unverified"}
 
 
 def _factor_rows(n: int, k: int) -> list[int]:
