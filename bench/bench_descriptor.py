@@ -28,7 +28,7 @@ def main() -> None:
 
     from automerge_core.descriptor import default_weights_path, get_descriptor
     from automerge_core.descriptor.dataset import SubmapConfig, SubmapSet, simulate_submaps
-    from automerge_core.descriptor.network import preprocess_points, preprocess_projection
+    from automerge_core.descriptor.network import preprocess_bev, preprocess_points, preprocess_projection
 
     torch.set_num_threads(args.threads)
     if args.submaps:
@@ -59,8 +59,12 @@ def main() -> None:
     for c in clouds:
         preprocess_projection(c, cfg)
     t_img = (time.perf_counter() - t) / len(clouds) * 1000
+    t = time.perf_counter()
+    for c in clouds:
+        preprocess_bev(c, cfg)
+    t_bev = (time.perf_counter() - t) / len(clouds) * 1000
     print(f"fused breakdown: point preprocessing {t_pts:.1f} ms, projection {t_img:.1f} ms, "
-          "network = the rest")
+          f"BEV spectrum {t_bev:.1f} ms (0 features: {not cfg.bev_harmonics}), network = the rest")
     params = sum(p.numel() for p in d.model.parameters())
     size = Path(weights).stat().st_size
     print(f"model: {params} parameters, weights file {size / 1e6:.2f} MB ({weights.name})")

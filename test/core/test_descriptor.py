@@ -103,6 +103,7 @@ from automerge_core.descriptor.network import (  # noqa: E402
     NetworkConfig,
     NetworkDescriptor,
     edge_yaw,
+    preprocess_bev,
     preprocess_points,
     save_model,
 )
@@ -150,14 +151,38 @@ def test_projection_branch_yaw_invariant_on_column_multiples(random_weights) -> 
 
 
 def test_point_branch_and_fused_yaw_invariant(random_weights) -> None:
+    """Exact for a reverse traversal; for any other yaw up to the BEV image's cells (the
+    point input itself is exact), closer than another place."""
     fused = NetworkDescriptor.from_checkpoint(random_weights, branch="fused")
     point = NetworkDescriptor(fused.model, "point")
     pts = town(7)
-    step = 2 * np.pi / fused.cfg.proj_cols
-    for yaw in (np.pi, 30 * step, 7 * step):  # the projection is exact on column multiples
-        np.testing.assert_allclose(fused.compute(rotate(pts, yaw)), fused.compute(pts), atol=1e-4)
-    for yaw in (np.pi, 1.234, -2.0):  # the point branch for any yaw
-        np.testing.assert_allclose(point.compute(rotate(pts, yaw)), point.compute(pts), atol=1e-4)
+    np.testing.assert_allclose(fused.compute(rotate(pts, np.pi)), fused.compute(pts), atol=1e-4)
+    np.testing.assert_allclose(point.compute(rotate(pts, np.pi)), point.compute(pts), atol=1e-4)
+    other = float(point.compute(town(6)) @ point.compute(pts))
+    for yaw in (1.234, -2.0, 0.3):
+        assert float(point.compute(rotate(pts, yaw)) @ point.compute(pts)) > max(other, 0.998)
+    for k in (1, 17, 60):  # the projection is exact on column multiples
+        yaw = k * 2 * np.pi / fused.cfg.proj_cols
+        v = NetworkDescriptor(fused.model, "projection")
+        np.testing.assert_allclose(v.compute(rotate(pts, yaw)), v.compute(pts), atol=2e-5)
+
+
+def test_bev_spectrum_ignores_where_the_keyframe_stands_and_its_yaw() -> None:
+    """The BEV spectrum magnitudes: exact under a 180-degree turn, nearly so under any
+    yaw and a few metres of offset (the other lane), and further from other places."""
+    cfg = NetworkConfig()
+    pts = town(7)
+    ref = preprocess_bev(pts, cfg)
+    assert ref.shape == cfg.bev_shape == (cfg.bev_radii, cfg.bev_harmonics + 1)
+    assert abs(float(np.linalg.norm(ref)) - 1.0) < 1e-5
+    np.testing.assert_allclose(preprocess_bev(rotate(pts, np.pi), cfg), ref, atol=1e-6)
+    moved = [rotate(pts, yaw) for yaw in (1.234, -2.0, 0.3)]
+    moved += [pts + np.array([dx, dy, 0.0]) for dx, dy in ((3.0, 0.0), (0.0, -4.0), (2.5, 2.5))]
+    same = min(float(np.sum(preprocess_bev(m, cfg) * ref)) for m in moved)
+    others = max(float(np.sum(preprocess_bev(town(k), cfg) * ref)) for k in (6, 8, 9))
+    assert same > 0.995 and same > others
+    assert not preprocess_bev(np.zeros((0, 3)), cfg).any()
+    assert NetworkConfig(bev_harmonics=0).bev_shape == (0, 0)
 
 
 def test_point_preprocessing_box_ground_and_count() -> None:

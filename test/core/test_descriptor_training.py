@@ -42,13 +42,13 @@ def _fixed_loss(model: FusionNet, data, cfg: TrainConfig) -> float:
     """Fused-output loss of 24 fixed tuples on fixed inputs."""
     rng = np.random.default_rng(123)
     miner = TupleMiner(data.positions, np.zeros(len(data), dtype=int), cfg, data.segment)
-    pts, img = precompute_inputs(data, cfg.network, 1, 0.0, np.random.default_rng(5), progress=False)
+    pts, img, bev = precompute_inputs(data, cfg.network, 1, 0.0, np.random.default_rng(5), progress=False)
     tuples = [miner.sample(rng) for _ in range(24)]
     idx = np.concatenate([[a, *p, *n, o] for a, p, n, o in tuples])
     model.eval()
     with torch.inference_mode():
         out = model(torch.from_numpy(pts[idx, 0].astype(np.float32)),
-                    torch.from_numpy(img[idx, 0].astype(np.float32)))["fused"]
+                    torch.from_numpy(img[idx, 0].astype(np.float32)), torch.from_numpy(bev[idx, 0]))["fused"]
     v = out.reshape(24, 2 + cfg.num_pos + cfg.num_neg, -1)
     return float(lazy_quadruplet_loss(v[:, 0], v[:, 1 : 1 + cfg.num_pos], v[:, 1 + cfg.num_pos : -1], v[:, -1]))
 
@@ -100,8 +100,8 @@ def test_miner_draws_a_positive_from_another_segment_where_there_is_one(data) ->
 def test_upper_fov_augmentation_removes_what_a_narrow_sensor_misses(data) -> None:
     """With the augmentation on every crop, nothing lies above the drawn elevation."""
     cfg = SMALL
-    _, full = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False)
-    _, cut = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False,
+    _, full, _ = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False)
+    _, cut, _ = precompute_inputs(data, cfg, 1, 0.0, np.random.default_rng(5), progress=False,
                                upper_fov_prob=1.0, upper_fov_deg=(2.0, 2.0))
     span = cfg.proj_elevation_max_deg - cfg.proj_elevation_min_deg
     first_row_above = int(np.ceil((2.0 - cfg.proj_elevation_min_deg) / span * cfg.proj_rows))

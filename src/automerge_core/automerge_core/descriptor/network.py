@@ -12,9 +12,17 @@ Two branches see the same sub-map (keyframe frame, z up):
   principal axis of the point spread used before only within 13 deg), the box is
   cut in that frame, and the points
   are symmetrized (a quarter of them plus their copies rotated by 90, 180 and 270
-  deg, which removes the ambiguity of that orientation): the branch is exactly
+  deg, which removes the ambiguity of that orientation): the point input is exactly
   invariant to yaw, up to the stability of the orientation under noise and
-  translation.
+  translation. Next to the NetVLAD vector the FC layer sees the *BEV spectrum
+  magnitudes* of the same points (:func:`preprocess_bev`, a Fourier-Mellin
+  construction): the magnitude of the 2-D Fourier transform of a bird's-eye height
+  image ignores where the keyframe stands (a shift changes only phases), and on a
+  polar grid of frequencies a yaw rotation becomes a cyclic shift along the angle,
+  whose DFT magnitudes ignore it too (exactly for 180 deg, otherwise up to the
+  image's cells: cosine above 0.998 in the tests). The projection, seen from the keyframe's
+  origin, changes when a robot drives the other lane; this part does not (on the
+  validation city the hand-crafted vector alone reaches the network's Recall@1).
 * projection branch: spherical projection of the points within
   ``proj_max_range_m`` (rows: elevation, columns: azimuth; channels: nearness,
   height above ground, occupancy), convolutions with circular padding along the
@@ -43,12 +51,14 @@ need more.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+from scipy.ndimage import map_coordinates
 from torch import nn
 from torch.nn import functional as F
 
@@ -64,6 +74,7 @@ __all__ = [
     "NetworkDescriptor",
     "preprocess_points",
     "preprocess_projection",
+    "preprocess_bev",
     "save_model",
     "load_model",
     "weights_digest",
@@ -98,6 +109,16 @@ class NetworkConfig:
     proj_clusters: NetVLAD clusters of the projection branch.
     proj_fourier_terms: azimuth Fourier magnitudes per feature channel next to the
         NetVLAD vector (0: NetVLAD alone).
+    bev_radius_m: radius of the disc of the bird's-eye height image of the BEV
+        spectrum (raised-cosine window, so what enters or leaves the disc changes
+        the image gradually) [m].
+    bev_cell_m: cell size of that image [m].
+    bev_radii: radial frequencies 1..bev_radii of the polar spectrum (cycles per
+        image diameter; wavelengths down to 2 * bev_radius_m / bev_radii).
+    bev_angles: angles of the polar spectrum over [0, 180) deg (the magnitude of a
+        real image's spectrum is point symmetric).
+    bev_harmonics: DFT magnitudes 0..bev_harmonics along the angle per radius, fed
+        to the point branch's FC layer (0: no BEV spectrum).
     branch_dim: output of each branch's fully connected layer.
     attention_channels: channels each branch vector is split into for the attention
         fusion (must divide branch_dim).
@@ -118,6 +139,11 @@ class NetworkConfig:
     proj_channels: tuple[int, ...] = (16, 32, 64, 128)
     proj_clusters: int = 16
     proj_fourier_terms: int = 8
+    bev_radius_m: float = 40.0
+    bev_cell_m: float = 1.0
+    bev_radii: int = 24
+    bev_angles: int = 64
+    bev_harmonics: int = 8
     branch_dim: int = 128
     attention_channels: int = 16
 
@@ -126,6 +152,13 @@ class NetworkConfig:
             raise ConfigError("branch_dim must be a multiple of attention_channels")
         if self.num_points % 4:
             raise ConfigError("num_points must be a multiple of 4 (the 90-degree copies)")
+        if self.bev_harmonics and not (self.bev_radii < self.bev_radius_m / self.bev_cell_m
+                                       and 2 * self.bev_harmonics < self.bev_angles):
+            raise ConfigError("bev_radii < bev_radius_m / bev_cell_m and bev_harmonics < bev_angles / 2 required")
+
+    @property
+    def bev_shape(self) -> tuple[int, int]:
+        return (self.bev_radii, self.bev_harmonics + 1) if self.bev_harmonics else (0, 0)
 
     @property
     def out_dim(self) -> int:
@@ -251,6 +284,47 @@ def preprocess_projection(points: np.ndarray, cfg: NetworkConfig) -> np.ndarray:
     return img
 
 
+@functools.lru_cache(maxsize=8)
+def _bev_grid(radius_m: float, cell_m: float, radii: int, angles: int) -> tuple[np.ndarray, np.ndarray]:
+    """(window, polar sample coordinates into the centred spectrum) of a BEV spectrum."""
+    n = int(round(2 * radius_m / cell_m))
+    yy, xx = (np.mgrid[0:n, 0:n] + 0.5) * cell_m - radius_m
+    r = np.hypot(xx, yy)
+    window = np.where(r < radius_m, 0.5 * (1 + np.cos(np.pi * r / radius_m)), 0.0)
+    theta = np.pi * np.arange(angles) / angles
+    rho = np.arange(1, radii + 1)[:, None]
+    coords = np.stack([n // 2 + rho * np.sin(theta), n // 2 + rho * np.cos(theta)]).reshape(2, -1)
+    return window, coords
+
+
+def preprocess_bev(points: np.ndarray, cfg: NetworkConfig) -> np.ndarray:
+    """(bev_radii, bev_harmonics + 1) float32 BEV spectrum magnitudes (module docstring).
+
+    Image: the highest point above the ground per cell (clipped at max_height_m) in
+    the windowed disc; the square roots of its Fourier magnitudes (compressing the
+    dominant low frequencies) sampled on the polar grid; per radius, the DFT
+    magnitudes along the angle; L2-normalized as a whole.
+    """
+    out = np.zeros(cfg.bev_shape, dtype=np.float32)
+    pts = _as_points(points)
+    if not cfg.bev_harmonics or len(pts) == 0:
+        return out
+    window, coords = _bev_grid(cfg.bev_radius_m, cfg.bev_cell_m, cfg.bev_radii, cfg.bev_angles)
+    n = window.shape[0]
+    ij = np.floor((pts[:, :2] + cfg.bev_radius_m) / cfg.bev_cell_m).astype(np.int64)
+    inside = ((ij >= 0) & (ij < n)).all(axis=1)
+    height = np.clip(pts[inside, 2] - estimate_ground_z(pts), 0.0, cfg.max_height_m)
+    img = np.zeros(n * n)
+    np.maximum.at(img, ij[inside, 1] * n + ij[inside, 0], height)
+    spectrum = np.abs(np.fft.fftshift(np.fft.fft2(img.reshape(n, n) * window)))
+    polar = np.sqrt(map_coordinates(spectrum, coords, order=1)).reshape(cfg.bev_radii, cfg.bev_angles)
+    v = np.abs(np.fft.rfft(polar, axis=1))[:, : cfg.bev_harmonics + 1]
+    norm = np.linalg.norm(v)
+    if norm > 1e-12:
+        out[:] = v / norm
+    return out
+
+
 # ----------------------------------------------------------------------------- modules
 
 
@@ -275,7 +349,8 @@ class NetVLAD(nn.Module):
 
 
 class PointBranch(nn.Module):
-    """Shared per-point MLP (PointNet) + NetVLAD + FC: (B, N, 3) -> (B, branch_dim)."""
+    """Shared per-point MLP (PointNet) + NetVLAD, next to the BEV spectrum magnitudes,
+    + FC: (B, N, 3), (B, R, H) -> (B, branch_dim)."""
 
     def __init__(self, cfg: NetworkConfig) -> None:
         super().__init__()
@@ -286,12 +361,13 @@ class PointBranch(nn.Module):
             width = w
         self.mlp = nn.Sequential(*layers)
         self.vlad = NetVLAD(width, cfg.point_clusters)
-        self.fc = nn.Linear(width * cfg.point_clusters, cfg.branch_dim)
+        bev_r, bev_h = cfg.bev_shape
+        self.fc = nn.Linear(width * cfg.point_clusters + bev_r * bev_h, cfg.branch_dim)
 
-    def forward(self, points: torch.Tensor) -> torch.Tensor:
+    def forward(self, points: torch.Tensor, bev: torch.Tensor) -> torch.Tensor:
         b, n, _ = points.shape
         local = self.mlp(points.reshape(b * n, 3)).reshape(b, n, -1)
-        return self.fc(self.vlad(local))
+        return self.fc(torch.cat([self.vlad(local), bev.flatten(1)], dim=1))
 
 
 class _CircularConv(nn.Module):
@@ -372,7 +448,7 @@ class AttentionFusion(nn.Module):
 
 
 class FusionNet(nn.Module):
-    """The whole network: forward(points, image) -> dict of unit vectors
+    """The whole network: forward(points, image, bev) -> dict of unit vectors
     ``fused`` (B, out_dim), ``point`` and ``projection`` (B, branch_dim)."""
 
     def __init__(self, cfg: NetworkConfig) -> None:
@@ -382,8 +458,8 @@ class FusionNet(nn.Module):
         self.projection = ProjectionBranch(cfg)
         self.fusion = AttentionFusion(cfg.branch_dim, cfg.attention_channels)
 
-    def forward(self, points: torch.Tensor, image: torch.Tensor) -> dict[str, torch.Tensor]:
-        vp = self.point(points)
+    def forward(self, points: torch.Tensor, image: torch.Tensor, bev: torch.Tensor) -> dict[str, torch.Tensor]:
+        vp = self.point(points, bev)
         vr = self.projection(image)
         return {
             "fused": self.fusion(vp, vr),
@@ -410,7 +486,7 @@ def load_model(path: str | Path) -> tuple[FusionNet, dict[str, Any]]:
 
     try:
         blob = torch.load(Path(path), map_location="cpu", weights_only=True)
-        cfg = from_dict(NetworkConfig, blob["config"])
+        cfg = from_dict(NetworkConfig, {"bev_harmonics": 0, **blob["config"]})  # older files: none
         model = FusionNet(cfg)
         model.load_state_dict(blob["state_dict"])
     except (OSError, KeyError, RuntimeError, ConfigError) as exc:
@@ -448,28 +524,27 @@ class NetworkDescriptor:
         model, meta = load_model(path)
         return cls(model, branch, meta)
 
-    def inputs(self, clouds: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor]:
-        """Network inputs of a batch of clouds (deterministic preprocessing)."""
+    def inputs(self, clouds: list[np.ndarray]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Network inputs (points, image, bev) of a batch of clouds (deterministic preprocessing)."""
         pts = np.stack([preprocess_points(c, self.cfg) for c in clouds])
         img = np.stack([preprocess_projection(c, self.cfg) for c in clouds])
-        return torch.from_numpy(pts), torch.from_numpy(img)
+        bev = np.stack([preprocess_bev(c, self.cfg) for c in clouds])
+        return torch.from_numpy(pts), torch.from_numpy(img), torch.from_numpy(bev)
 
     def compute_batch(self, clouds: list[np.ndarray]) -> np.ndarray:
         """(B, dim) float32 unit vectors of a batch of clouds."""
         if not clouds:
             return np.zeros((0, self.dim), dtype=np.float32)
-        pts, img = self.inputs(clouds)
         with torch.inference_mode():
-            out = self.model(pts, img)[self.name]
+            out = self.model(*self.inputs(clouds))[self.name]
         return out.numpy().astype(np.float32)
 
     def compute_all(self, clouds: list[np.ndarray], batch: int = 32) -> dict[str, np.ndarray]:
         """All three outputs ("fused", "point", "projection") of a list of clouds, one pass."""
         outs: dict[str, list[np.ndarray]] = {"fused": [], "point": [], "projection": []}
         for s in range(0, len(clouds), batch):
-            pts, img = self.inputs(clouds[s : s + batch])
             with torch.inference_mode():
-                res = self.model(pts, img)
+                res = self.model(*self.inputs(clouds[s : s + batch]))
             for k in outs:
                 outs[k].append(res[k].numpy().astype(np.float32))
         return {k: np.concatenate(v) if v else np.zeros((0, 1), np.float32) for k, v in outs.items()}

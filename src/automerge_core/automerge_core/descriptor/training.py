@@ -45,6 +45,7 @@ from automerge_core.descriptor.dataset import SubmapSet
 from automerge_core.descriptor.network import (
     FusionNet,
     NetworkConfig,
+    preprocess_bev,
     preprocess_points,
     preprocess_projection,
     save_model,
@@ -203,12 +204,13 @@ def precompute_inputs(
     data: SubmapSet, net_cfg: NetworkConfig, variants: int, translation_m: float,
     rng: np.random.Generator, progress: bool = True, *,
     upper_fov_prob: float = 0.0, upper_fov_deg: tuple[float, float] = (1.0, 15.0),
-) -> tuple[np.ndarray, np.ndarray]:
-    """(K, V, num_points, 3) float16 point inputs and (K, V, 3, H, W) float16 images
-    (augmentations: see TrainConfig)."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(K, V, num_points, 3) float16 point inputs, (K, V, 3, H, W) float16 images and
+    (K, V, *bev_shape) float32 BEV spectra (augmentations: see TrainConfig)."""
     k = len(data)
     pts = np.zeros((k, variants, net_cfg.num_points, 3), dtype=np.float16)
     img = np.zeros((k, variants, 3, net_cfg.proj_rows, net_cfg.proj_cols), dtype=np.float16)
+    bev = np.zeros((k, variants, *net_cfg.bev_shape), dtype=np.float32)
     items = range(k)
     if progress:
         from tqdm import tqdm
@@ -225,21 +227,23 @@ def precompute_inputs(
                 cloud = cloud[cloud[:, 2] <= top * np.hypot(cloud[:, 0], cloud[:, 1])]
             pts[i, v] = preprocess_points(cloud, net_cfg, rng)
             img[i, v] = preprocess_projection(cloud, net_cfg)
-    return pts, img
+            bev[i, v] = preprocess_bev(cloud, net_cfg)
+    return pts, img, bev
 
 
 def _checkpoint_path(out_dir: Path) -> Path:
     return out_dir / "checkpoint.pt"
 
 
-def _embed_bank(model: FusionNet, pts: np.ndarray, img: np.ndarray, batch: int = 64) -> np.ndarray:
+def _embed_bank(model: FusionNet, pts: np.ndarray, img: np.ndarray, bev: np.ndarray,
+                batch: int = 64) -> np.ndarray:
     model.eval()
     out = []
     with torch.inference_mode():
         for s in range(0, len(pts), batch):
             p = torch.from_numpy(pts[s : s + batch, 0].astype(np.float32))
             m = torch.from_numpy(img[s : s + batch, 0].astype(np.float32))
-            out.append(model(p, m)["fused"].numpy())
+            out.append(model(p, m, torch.from_numpy(bev[s : s + batch, 0]))["fused"].numpy())
     model.train()
     return np.concatenate(out)
 
@@ -278,8 +282,7 @@ def train(
                                upper_fov_prob=cfg.augment_upper_fov_prob,
                                upper_fov_deg=cfg.augment_upper_fov_deg)
              for d in data]
-    pts = np.concatenate([p for p, _ in parts])
-    img = np.concatenate([m for _, m in parts])
+    pts, img, bev = (np.concatenate([part[x] for part in parts]) for x in range(3))
     prep_s = time.perf_counter() - t0
     log.info("%d keyframes (%d anchors), inputs in %.0f s", len(positions), len(miner.anchors), prep_s)
 
@@ -330,7 +333,7 @@ def train(
         for group in opt.param_groups:
             group["lr"] = cfg.lr * (0.05 + 0.95 * 0.5 * (1 + np.cos(np.pi * progress_of())))
         if cfg.hard_refresh_steps and step > 0 and step % cfg.hard_refresh_steps == 0:
-            bank = _embed_bank(model, pts, img)
+            bank = _embed_bank(model, pts, img, bev)
             sim = bank @ bank.T
             miner.hard = np.argsort(-sim, axis=1)[:, : 10 * cfg.num_neg]
         tuples = [miner.sample(rng) for _ in range(cfg.batch_tuples)]
@@ -338,7 +341,7 @@ def train(
         var = rng.integers(0, cfg.variants, len(idx))
         p_in = torch.from_numpy(pts[idx, var].astype(np.float32))
         m_in = torch.from_numpy(img[idx, var].astype(np.float32))
-        out = model(p_in, m_in)
+        out = model(p_in, m_in, torch.from_numpy(bev[idx, var]))
         loss = torch.zeros(())
         for name, weight in (("fused", 1.0), ("point", cfg.aux_weight), ("projection", cfg.aux_weight)):
             v = out[name].reshape(cfg.batch_tuples, per_tuple, -1)
