@@ -21,7 +21,8 @@ from automerge_core.descriptor.training import (  # noqa: E402
 )
 
 SMALL = NetworkConfig(num_points=512, point_mlp=(16, 32), point_clusters=8, proj_rows=16, proj_cols=60,
-                      proj_channels=(8, 16, 32), proj_clusters=8, branch_dim=32, attention_channels=8)
+                      proj_channels=(8, 16, 32), proj_clusters=8, branch_dim=32, attention_channels=8,
+                      bev_radii=8, bev_harmonics=4)
 
 
 def small_config(**kw) -> TrainConfig:
@@ -54,7 +55,9 @@ def _fixed_loss(model: FusionNet, data, cfg: TrainConfig) -> float:
 
 
 def test_training_decreases_loss_and_exports(data, tmp_path) -> None:
-    cfg = small_config()
+    # 60 steps: the BEV features' batch norm needs a few dozen steps before the point
+    # branch gains from them (after 30: 0.64 of a loss of 0.69)
+    cfg = small_config(steps=60)
     torch.manual_seed(cfg.seed)
     before = _fixed_loss(FusionNet(cfg.network), data, cfg)
     result = train([data], cfg, tmp_path / "run", resume=False, progress=False)
