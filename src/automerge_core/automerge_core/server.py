@@ -589,8 +589,9 @@ class MergeServer:
         return result
 
     def _verified(self, hyps: list[OverlapHypothesis]) -> list[tuple[OverlapHypothesis, dict | None, np.ndarray]]:
-        """(hypothesis, registration or None, T_rough) in the order given; registration
-        {"unverified": True, ...} for those max_verified_overlaps_per_segment leaves out."""
+        """(hypothesis, registration or None, T_rough) in the order given, verified heaviest
+        first; the registration is _UNVERIFIED for those max_verified_overlaps_per_segment
+        leaves out."""
         ccfg, cap = self.config.clustering, self.config.max_verified_overlaps_per_segment
         out: list = [None] * len(hyps)
         held: dict[str, int] = {}  # accepted overlaps per segment so far, heaviest first
