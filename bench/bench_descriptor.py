@@ -64,7 +64,7 @@ def main() -> None:
         preprocess_bev(c, cfg)
     t_bev = (time.perf_counter() - t) / len(clouds) * 1000
     print(f"fused breakdown: point preprocessing {t_pts:.1f} ms, projection {t_img:.1f} ms, "
-          f"BEV spectrum {t_bev:.1f} ms (0 features: {not cfg.bev_harmonics}), network = the rest")
+          f"BEV spectrum {t_bev:.1f} ms, network = the rest")
     params = sum(p.numel() for p in d.model.parameters())
     size = Path(weights).stat().st_size
     print(f"model: {params} parameters, weights file {size / 1e6:.2f} MB ({weights.name})")

@@ -161,10 +161,10 @@ def test_point_branch_and_fused_yaw_invariant(random_weights) -> None:
     other = float(point.compute(town(6)) @ point.compute(pts))
     for yaw in (1.234, -2.0, 0.3):
         assert float(point.compute(rotate(pts, yaw)) @ point.compute(pts)) > max(other, 0.998)
+    projection = NetworkDescriptor(fused.model, "projection")
     for k in (1, 17, 60):  # the projection is exact on column multiples
         yaw = k * 2 * np.pi / fused.cfg.proj_cols
-        v = NetworkDescriptor(fused.model, "projection")
-        np.testing.assert_allclose(v.compute(rotate(pts, yaw)), v.compute(pts), atol=2e-5)
+        np.testing.assert_allclose(projection.compute(rotate(pts, yaw)), projection.compute(pts), atol=2e-5)
 
 
 def test_bev_spectrum_ignores_where_the_keyframe_stands_and_its_yaw() -> None:

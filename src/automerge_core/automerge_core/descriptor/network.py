@@ -20,7 +20,7 @@ Two branches see the same sub-map (keyframe frame, z up):
   image ignores where the keyframe stands (a shift changes only phases), and on a
   polar grid of frequencies a yaw rotation becomes a cyclic shift along the angle,
   whose DFT magnitudes ignore it too (exactly for 180 deg, otherwise up to the
-  image's cells: cosine above 0.998 in the tests). The projection, seen from the keyframe's
+  image's cells: cosine above 0.995 in the tests). The projection, seen from the keyframe's
   origin, changes when a robot drives the other lane; this part does not. On the
   validation city the hand-crafted vector alone has a Recall@1 of 0.87, as high as
   the whole network before it; with it the point branch rose from 0.2 to 0.94.
@@ -64,6 +64,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from automerge_core.config import from_dict, to_dict
+from automerge_core.descriptor.bev_spectrum import BevSpectrum, BevSpectrumConfig
 from automerge_core.descriptor.scancontext import estimate_ground_z
 from automerge_core.errors import ConfigError, InputError
 
@@ -286,38 +287,36 @@ def preprocess_projection(points: np.ndarray, cfg: NetworkConfig) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=8)
-def _bev_grid(radius_m: float, cell_m: float, radii: int, angles: int) -> tuple[np.ndarray, np.ndarray]:
-    """(window, polar sample coordinates into the centred spectrum) of a BEV spectrum."""
-    n = int(round(2 * radius_m / cell_m))
+def _bev_grid(radius_m: float, cell_m: float, max_height_m: float, radii: int,
+              angles: int) -> tuple[BevSpectrum, np.ndarray, np.ndarray]:
+    """(height image maker, window, polar sample coordinates into the centred spectrum)."""
+    image = BevSpectrum(BevSpectrumConfig(size_m=2 * radius_m, cell_m=cell_m, max_height_m=max_height_m,
+                                          num_frequencies=1))
+    n = image.cells
     yy, xx = (np.mgrid[0:n, 0:n] + 0.5) * cell_m - radius_m
     r = np.hypot(xx, yy)
     window = np.where(r < radius_m, 0.5 * (1 + np.cos(np.pi * r / radius_m)), 0.0)
     theta = np.pi * np.arange(angles) / angles
     rho = np.arange(1, radii + 1)[:, None]
     coords = np.stack([n // 2 + rho * np.sin(theta), n // 2 + rho * np.cos(theta)]).reshape(2, -1)
-    return window, coords
+    return image, window, coords
 
 
 def preprocess_bev(points: np.ndarray, cfg: NetworkConfig) -> np.ndarray:
     """(bev_radii, bev_harmonics + 1) float32 BEV spectrum magnitudes (module docstring).
 
-    Image: the highest point above the ground per cell (clipped at max_height_m) in
-    the windowed disc; the square roots of its Fourier magnitudes (compressing the
-    dominant low frequencies) sampled on the polar grid; per radius, the DFT
-    magnitudes along the angle; L2-normalized as a whole.
+    Image: the highest point above the ground per cell, clipped at max_height_m
+    (:meth:`BevSpectrum.image`), in the windowed disc; the square roots of its Fourier
+    magnitudes (compressing the dominant low frequencies) sampled on the polar grid;
+    per radius, the DFT magnitudes along the angle; L2-normalized as a whole.
     """
     out = np.zeros(cfg.bev_shape, dtype=np.float32)
-    pts = _as_points(points)
-    if not cfg.bev_harmonics or len(pts) == 0:
+    if not cfg.bev_harmonics:
         return out
-    window, coords = _bev_grid(cfg.bev_radius_m, cfg.bev_cell_m, cfg.bev_radii, cfg.bev_angles)
-    n = window.shape[0]
-    ij = np.floor((pts[:, :2] + cfg.bev_radius_m) / cfg.bev_cell_m).astype(np.int64)
-    inside = ((ij >= 0) & (ij < n)).all(axis=1)
-    height = np.clip(pts[inside, 2] - estimate_ground_z(pts), 0.0, cfg.max_height_m)
-    img = np.zeros(n * n)
-    np.maximum.at(img, ij[inside, 1] * n + ij[inside, 0], height)
-    spectrum = np.abs(np.fft.fftshift(np.fft.fft2(img.reshape(n, n) * window)))
+    image, window, coords = _bev_grid(cfg.bev_radius_m, cfg.bev_cell_m, cfg.max_height_m,
+                                      cfg.bev_radii, cfg.bev_angles)
+    # image() checks the shape and drops non-finite points; an empty cloud gives zeros
+    spectrum = np.abs(np.fft.fftshift(np.fft.fft2(image.image(points) * window)))
     polar = np.sqrt(map_coordinates(spectrum, coords, order=1)).reshape(cfg.bev_radii, cfg.bev_angles)
     v = np.abs(np.fft.rfft(polar, axis=1))[:, : cfg.bev_harmonics + 1]
     norm = np.linalg.norm(v)
