@@ -343,11 +343,12 @@ def test_config_file_mirrors_the_defaults():
     assert cfg == ServerConfig()
 
 
-def test_overlaps_beyond_max_verified_per_segment_are_left_unverified(offline, monkeypatch):
+def test_overlaps_beyond_max_verified_per_segment_are_left_unverified_then_forgotten(offline, monkeypatch):
     """With one verified overlap per segment, the weakest of A-B, A-C, B-C joins two segments
-    that each already hold a heavier accepted one: it is listed as unverified and costs no
-    sub-map ICP; the others are verified as without the cap, online (updates between the
-    keyframes) as offline."""
+    that each already hold a heavier accepted one: it is left out of the result, counted as
+    unverified, and costs no sub-map ICP; the others are verified as without the cap, online
+    (updates between the keyframes) as offline. Once nothing grows it is forgotten; a new
+    keyframe of one of its segments matches its pair afresh."""
     segs, ref = offline
     weakest = min(ref.weights, key=ref.weights.get)
     icp_pairs: list = []
@@ -357,24 +358,40 @@ def test_overlaps_beyond_max_verified_per_segment_are_left_unverified(offline, m
         icp_pairs.append(1)
         return real_icp(src, dst, T0, cfg)
 
+    def listed(r):
+        return [(o.seg_a, o.seg_b, o.direction, o.status) for o in r.overlaps]
+
     monkeypatch.setattr(server_mod, "icp_point_to_plane", counting_icp)
     config = ServerConfig(max_verified_overlaps_per_segment=1)
-    r = _run(_all_keyframes(segs), config=config)
+    srv = MergeServer(config)
+    held_back = segs[weakest[1]].keyframes[-1]
+    for kf in _all_keyframes(segs):
+        if kf is not held_back:
+            srv.add_keyframe(kf)
+    srv.update()
+    srv.add_keyframe(held_back)
+    r = srv.update()
     capped_icps = len(icp_pairs)
-    status = {(o.seg_a, o.seg_b): o for o in r.overlaps}
-    assert status[weakest].status == "unverified" and not status[weakest].accepted
-    assert "heavier accepted overlaps" in status[weakest].reason
+    assert weakest not in {(o.seg_a, o.seg_b) for o in r.overlaps}
+    assert r.stats["overlaps_unverified"] == 1
     assert r.clusters == [["A", "B", "C"], ["D"]]
-    for o in ref.overlaps:
-        if (o.seg_a, o.seg_b) != weakest:
-            mine = status[(o.seg_a, o.seg_b)]
-            assert mine.status == o.status
-            np.testing.assert_allclose(mine.T_a_b, o.T_a_b, atol=1e-9)
+    assert listed(r) == [x for x in listed(ref) if x[:2] != weakest]
+    for o, mine in zip([o for o in ref.overlaps if (o.seg_a, o.seg_b) != weakest], r.overlaps):
+        np.testing.assert_allclose(mine.T_a_b, o.T_a_b, atol=1e-9)
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
     icp_pairs.clear()
     _run(_all_keyframes(segs), config=ServerConfig())
     assert capped_icps < len(icp_pairs)
     online = _run(_all_keyframes(segs), update_every=7, config=config)
-    assert [(o.seg_a, o.seg_b, o.status) for o in online.overlaps] == \
-        [(o.seg_a, o.seg_b, o.status) for o in r.overlaps]
+    assert listed(online) == listed(r)
+
+    again = srv.update()  # nothing grew: the weakest is forgotten, nothing else changes
+    assert again.stats["overlaps_unverified"] == 0 and again.stats["pairs_matching"] == 0
+    assert listed(again) == listed(r) and again.clusters == r.clusters
+    for s in "ABCD":
+        np.testing.assert_allclose(again.T_map_odom[s], r.T_map_odom[s], atol=1e-6)
+    srv.add_keyframe(dataclasses.replace(held_back, index=held_back.index + 1,
+                                         stamp_ns=held_back.stamp_ns + 10**8))
+    grown = srv.update()  # the weakest's pair is matched afresh: unverified again, not lost
+    assert grown.stats["overlaps_unverified"] == 1 and weakest not in {(o.seg_a, o.seg_b) for o in grown.overlaps}

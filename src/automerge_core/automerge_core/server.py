@@ -36,6 +36,7 @@ from automerge_core.backend import BackendConfig, ClosureFactor, PoseGraphBacken
 from automerge_core.clustering import ClusteringConfig, overlap_weight, spectral_clusters
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T
+from automerge_core.heap import release_free_heap
 from automerge_core.lcd import LcdConfig, OverlapHypothesis, PairMatcher
 from automerge_core.registration import (RegistrationConfig, RegistrationResult, icp_point_to_plane,
                                          refine_overlap, rough_transform, verify_pairs_of)
@@ -89,13 +90,17 @@ class ServerConfig:
         against the optimized poses (consistency).
     max_verified_overlaps_per_segment: hypotheses are verified (sub-map ICP) from
         the heaviest down; one whose two segments both already hold this many
-        accepted, heavier overlaps is left unverified (status "unverified"), since
-        neither could take it into the graph. Every segment's heaviest accepted
-        overlaps are thus always verified, and the set verified is a function of the
-        hypotheses alone (not of when updates ran). Where every pass of a street
-        overlaps every earlier one, verifying them all costs three ICPs per pass
-        pair, the square of the passes (the hour-long soak: updates of 100-200 s);
-        twice max_graph_overlaps_per_segment leaves the consistency checks spare
+        accepted, heavier overlaps is left unverified and out of the result (counted
+        in its stats as overlaps_unverified), since neither could take it into the
+        graph. Every segment's heaviest accepted overlaps are thus always verified,
+        and the set verified is a function of the hypotheses alone (not of when
+        updates ran). Where every pass of a street overlaps every earlier one,
+        verifying them all costs three ICPs per pass pair, the square of the passes
+        (the hour-long soak: updates of 100-200 s), and keeping them all (hypothesis,
+        closure rows, ledger) the square of the passes in memory: an unverified
+        hypothesis of a settled pair whose segments' heavier overlaps are settled too
+        is forgotten (more keyframes of either segment match the pair afresh).
+        Twice max_graph_overlaps_per_segment leaves the consistency checks spare
         overlaps to compare against. 0: verify all.
     max_optimized_segments: segments a cluster's pose graph optimizes jointly.
         Beyond this many, the oldest settled segments (no new keyframes since the
@@ -141,12 +146,12 @@ class ServerConfig:
             raise ConfigError("max_optimized_segments >= 2 required")
 
 
-@dataclass
+@dataclass(slots=True)  # one per matched keyframe pair: many
 class ClosureRecord:
     """One candidate loop closure (a matched keyframe pair of an overlap hypothesis).
 
-    status: "accepted", "pending_geometry", "rejected_registration",
-    "contradicted" or "unverified"; reason: why it is not accepted ("" when it is).
+    status: "accepted", "pending_geometry", "rejected_registration" or
+    "contradicted"; reason: why it is not accepted ("" when it is).
     """
 
     seg_a: str
@@ -177,7 +182,7 @@ class ClosureRecord:
                 "status": self.status, "overlap_length_m": self.overlap_length_m, "weight": self.weight}
 
 
-@dataclass
+@dataclass(slots=True)
 class OverlapRecord:
     """One overlap hypothesis of a pair (per traversal direction) and its verdict.
 
@@ -585,31 +590,49 @@ class MergeServer:
         self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
         result = self._result(segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                               contradicted, weights)
+        # held unverified, not forgotten
+        result.stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(overlaps)
         self.store.replace_ledger([_record_dict(o) for o in result.overlaps], weights)
+        release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
         return result
 
     def _verified(self, hyps: list[OverlapHypothesis]) -> list[tuple[OverlapHypothesis, dict | None, np.ndarray]]:
-        """(hypothesis, registration or None, T_rough) in the order given, verified heaviest
-        first; the registration is _UNVERIFIED for those max_verified_overlaps_per_segment
-        leaves out."""
+        """(hypothesis, registration or None while geometry is missing, T_rough) of the
+        hypotheses max_verified_overlaps_per_segment lets through, in the order given,
+        verified heaviest first. Of those it leaves out, the ones no later keyframe can
+        bring back are forgotten: their pair is settled (no matcher) and both segments
+        hold that many heavier accepted overlaps of settled pairs, which only more
+        keyframes of those segments could change, and those match the pair afresh."""
         ccfg, cap = self.config.clustering, self.config.max_verified_overlaps_per_segment
         out: list = [None] * len(hyps)
         held: dict[str, int] = {}  # accepted overlaps per segment so far, heaviest first
+        held_settled: dict[str, int] = {}  # of them, those of settled pairs
+        forget: set[int] = set()
         order = sorted(range(len(hyps)), key=lambda k: (-overlap_weight(hyps[k].length_m,
                                                                         hyps[k].feature_distance, ccfg), k))
         for k in order:
             h = hyps[k]
+            settled = (h.seg_a, h.seg_b) not in self._matchers
             if cap and held.get(h.seg_a, 0) >= cap and held.get(h.seg_b, 0) >= cap:
-                A, B = self._segments[h.seg_a], self._segments[h.seg_b]
-                T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, self.config.registration)
-                out[k] = (h, _UNVERIFIED, T_rough)
+                if settled and held_settled.get(h.seg_a, 0) >= cap and held_settled.get(h.seg_b, 0) >= cap:
+                    forget.add(k)
                 continue
             reg, T_rough, _ = self._verify(h)
             out[k] = (h, reg, T_rough)
             if reg is not None and reg["accepted"]:
                 for seg in (h.seg_a, h.seg_b):
                     held[seg] = held.get(seg, 0) + 1
-        return out
+                    if settled:
+                        held_settled[seg] = held_settled.get(seg, 0) + 1
+        if forget:
+            gone = {id(hyps[k]) for k in forget}
+            for pair in {(hyps[k].seg_a, hyps[k].seg_b) for k in forget}:
+                kept = [h for h in self._hypotheses[pair] if id(h) not in gone]
+                if kept:
+                    self._hypotheses[pair] = kept
+                else:
+                    del self._hypotheses[pair]
+        return [o for o in out if o is not None]
 
     def _ambiguous(self, overlaps, live: list[int], contradicted: list[int]) -> set[str]:
         """Segments whose contradicted overlaps weigh >= ambiguity_ratio of their live ones."""
@@ -717,12 +740,7 @@ class MergeServer:
         for k, (h, reg, T_rough) in enumerate(overlaps):
             A, B = self._segments[h.seg_a], self._segments[h.seg_b]
             w = overlap_weight(h.length_m, h.feature_distance, ccfg)
-            if reg is _UNVERIFIED:
-                status, ok = "unverified", False
-                reason = (f"both segments hold {self.config.max_verified_overlaps_per_segment} "
-                          "heavier accepted overlaps")
-                reg = None
-            elif reg is None:
+            if reg is None:
                 status, reason, ok = "pending_geometry", "waiting for sub-map geometry", False
             elif k not in acc:
                 status, reason, ok = "rejected_registration", reg["reason"], False
@@ -759,10 +777,6 @@ class MergeServer:
     def close(self) -> None:
         """Close the store (the server object is unusable afterwards)."""
         self.store.close()
-
-
-# the registration of an overlap left unverified (max_verified_overlaps_per_segment)
-_UNVERIFIED: dict = {"accepted": False, "reason": "unverified"}
 
 
 def _factor_rows(n: int, k: int) -> list[int]:
