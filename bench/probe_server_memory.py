@@ -5,9 +5,12 @@ under new segment names) go into one MergeServer for ``--loops`` loops with an
 update every 100 keyframes; then the iSAM2 states, the pair matchers, the
 hypotheses, the segments and the store are released one after
 the other, each followed by ``gc.collect()`` and glibc's ``malloc_trim(0)``, and
-the resident memory is printed after each step.
+the resident memory is printed after each step. With ``--restart`` the server is
+closed instead and a new one resumes from its store: the replay's and the first
+update's time and resident memory (every pair is matched afresh then).
 
     python bench/probe_server_memory.py --loops 10 --work /tmp/bev_tiny
+    python bench/probe_server_memory.py --loops 30 --work /tmp/bev_tiny --restart
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import dataclasses
 import gc
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -35,6 +39,7 @@ def main() -> int:
     ap.add_argument("--preset", default="tiny", help="simulator preset (default tiny)")
     ap.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     ap.add_argument("--work", type=Path, default=None, help="dataset / keyframe cache directory")
+    ap.add_argument("--restart", action="store_true", help="resume a new server from the store instead")
     args = ap.parse_args()
     work = args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}"
     kfs = _keyframes(work, args.preset, args.seed)
@@ -60,6 +65,21 @@ def main() -> int:
                     srv.update()
         srv.update()
         report(f"{fed} keyframes, {len(srv.segments())} segments")
+        if args.restart:
+            srv.close()
+            del srv
+            report("server closed")
+            t0 = time.perf_counter()
+            srv = MergeServer(ServerConfig(), store_path=Path(tmp) / "server.db")
+            report(f"resumed from the store in {time.perf_counter() - t0:.1f} s")
+            t0 = time.perf_counter()
+            r = srv.update()
+            report(f"first update in {time.perf_counter() - t0:.1f} s ({len(r.overlaps)} overlaps)")
+            t0 = time.perf_counter()
+            r = srv.update()
+            report(f"second update in {time.perf_counter() - t0:.1f} s ({len(r.overlaps)} overlaps)")
+            srv.close()
+            return 0
         srv.backend.keep_only(set())
         report("without the iSAM2 states")
         srv._matchers.clear()

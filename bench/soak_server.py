@@ -144,6 +144,10 @@ def server_soak(args: argparse.Namespace) -> int:
         result = srv.update()
         last_update_s = time.perf_counter() - u0
         sample()
+        # what the keyframes themselves take: descriptor, pose, stamp, distance and yaw hint
+        need = sum(srv.descriptors(s).nbytes + sum(a.nbytes for a in srv.keyframe_poses(s))
+                   + 16 * srv.num_keyframes(s) for s in srv.segments())
+        print(f"keyframe arrays: {need / 2**20:.1f} MB ({need / max(fed - rejected, 1):.0f} B per keyframe)")
         srv.close()
     print(f"fed {fed} keyframes ({rejected} rejected) in {loop} loops, {updates + 1} updates; "
           f"{len(result.clusters)} clusters, {sum(1 for c in result.closures if c.accepted)} closures accepted")
