@@ -364,6 +364,7 @@ def test_overlaps_beyond_max_verified_per_segment_are_left_unverified_then_forgo
     monkeypatch.setattr(server_mod, "icp_point_to_plane", counting_icp)
     config = ServerConfig(max_verified_overlaps_per_segment=1)
     srv = MergeServer(config)
+    # the last keyframe comes after one update: the weakest's pair still grows, so it is held
     held_back = segs[weakest[1]].keyframes[-1]
     for kf in _all_keyframes(segs):
         if kf is not held_back:
