@@ -265,6 +265,12 @@ class _Segment:
         self.yaw[i] = kf.yaw_hint_rad
         self.n += 1
 
+    def compact(self) -> None:
+        """Drop the spare rows (a settled segment: growable arrays hold up to twice its keyframes)."""
+        if len(self.stamps) > self.n:
+            for name in ("desc", "T", "stamps", "dist", "yaw"):
+                setattr(self, name, getattr(self, name)[: self.n].copy())
+
 
 def _overlap_key(h: OverlapHypothesis, pairs: list[tuple[int, int]]) -> str:
     return f"{h.seg_a}|{h.seg_b}|{h.direction}|" + ",".join(f"{i}:{j}" for i, j in pairs)
@@ -587,6 +593,9 @@ class MergeServer:
                 by_residual.append(k)
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
         self._freeze_settled(clusters, T_map_odom, poses)
+        for s, seg in self._segments.items():
+            if seg.n and seg.n == self._n_at_update.get(s):
+                seg.compact()  # settled; should it grow again, append() doubles from n
         self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
         result = self._result(segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                               contradicted, weights)
