@@ -67,7 +67,9 @@ def test_server_node_rejects_bad_descriptors(ros_domain, repo_root, tmp_path) ->
     bad.append(m)
     try:
         _publish_until(node, pub, good + bad + [duplicate], lambda: status and "robot1" in status[-1].segments
-                       and status[-1].messages_rejected >= len(bad) and acks)
+                       and status[-1].messages_rejected >= len(bad)
+                       # the ack of the same update may arrive after its status
+                       and acks and list(acks[-1].contiguous_until) == list(status[-1].segment_keyframes))
         assert server.poll() is None, server.stdout.read()
     finally:
         node.destroy_node()

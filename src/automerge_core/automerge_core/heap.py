@@ -4,8 +4,8 @@ glibc keeps memory that C and C++ code freed (GTSAM's Bayes trees, SciPy's k-d
 trees, NumPy temporaries) in its arenas for reuse, and returns it on its own only
 from the top of the main heap. After a cluster's pose graph shrinks (its older
 segments frozen) the server's resident memory would stay at its peak: in the
-soak, 120 MB of free heap stayed resident for good. ``malloc_trim(0)`` releases
-every whole free page of every arena (10 ms on a 200 MB heap).
+soak, 125 MB of free heap stayed resident for good. ``malloc_trim(0)`` releases
+every whole free page of every arena (2-11 ms per update in the soak).
 """
 
 from __future__ import annotations

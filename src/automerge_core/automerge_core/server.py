@@ -460,6 +460,10 @@ class MergeServer:
         return True
 
     # -- update -----------------------------------------------------------------------------
+    def _settled(self, seg: str) -> bool:
+        """No new keyframe since the previous update."""
+        return self._segments[seg].n == self._n_at_update.get(seg)
+
     def _active(self) -> list[str]:
         return sorted(s for s, seg in self._segments.items() if seg.n > 0)
 
@@ -471,7 +475,7 @@ class MergeServer:
         matched afresh (the same costs, all recomputed)."""
         L = self.config.lcd.sequence_length
         ready = [s for s in segs if self._segments[s].n >= L]
-        grew = {s for s in ready if self._segments[s].n != self._n_at_update.get(s)}
+        grew = {s for s in ready if not self._settled(s)}
         for ai, a in enumerate(ready):
             A = self._segments[a]
             for b in ready[ai + 1:]:
@@ -594,13 +598,11 @@ class MergeServer:
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
         self._freeze_settled(clusters, T_map_odom, poses)
         for s, seg in self._segments.items():
-            if seg.n and seg.n == self._n_at_update.get(s):
+            if seg.n and self._settled(s):
                 seg.compact()  # settled; should it grow again, append() doubles from n
         self._n_at_update = {s: seg.n for s, seg in self._segments.items()}
         result = self._result(segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                               contradicted, weights)
-        # held unverified, not forgotten
-        result.stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(overlaps)
         self.store.replace_ledger([_record_dict(o) for o in result.overlaps], weights)
         release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
         return result
@@ -673,7 +675,7 @@ class MergeServer:
             frozen = dict(self._frozen_in(anchor, members))
             free = [s for s in members if s not in frozen]
             if len(free) > cap:
-                settled = sorted((s for s in free if self._segments[s].n == self._n_at_update.get(s)),
+                settled = sorted((s for s in free if self._settled(s)),
                                  key=lambda s: (int(self._segments[s].stamps[0]), s))
                 for s in settled[: len(free) - cap // 2]:
                     frozen[s] = (T_map_odom[s].copy(), poses[s].copy())
@@ -779,6 +781,7 @@ class MergeServer:
         stats["closures_rejected"] = len(closures) - stats["closures_accepted"]
         stats["segments_frozen"] = sum(len(f) for f in self._frozen.values())  # as of the next update
         stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
+        stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(overlaps)  # not forgotten
         return MergeResult(self._revision, clusters, cluster_of, T_map_odom, poses, stamps, closures,
                            orecs, dict(sorted(weights.items())), dict(sorted(overlap_m.items())), stats,
                            self.needed_geometry())
