@@ -7,10 +7,14 @@ hypotheses, the segments and the store are released one after
 the other, each followed by ``gc.collect()`` and glibc's ``malloc_trim(0)``, and
 the resident memory is printed after each step. With ``--restart`` the server is
 closed instead and a new one resumes from its store: the replay's and the first
-update's time and resident memory (every pair is matched afresh then).
+update's time and resident memory (every pair is matched afresh then). With
+``--new-anchor`` one more loop arrives under segment names that sort first, so
+every cluster gets a new anchor (its map frame): the time and peak resident
+memory of the two updates after it (the frozen segments move into the new frame).
 
     python bench/probe_server_memory.py --loops 10 --work /tmp/bev_tiny
     python bench/probe_server_memory.py --loops 30 --work /tmp/bev_tiny --restart
+    python bench/probe_server_memory.py --loops 30 --work /tmp/bev_tiny --new-anchor
 """
 
 from __future__ import annotations
@@ -21,11 +25,34 @@ import dataclasses
 import gc
 import sys
 import tempfile
+import threading
 import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
+
+
+class PeakRss:
+    """Highest resident memory [MB] seen while the block runs (sampled every 5 ms)."""
+
+    def __enter__(self):
+        from soak_server import rss_mb
+
+        self.mb, self._stop = 0.0, threading.Event()
+
+        def sample() -> None:
+            while not self._stop.is_set():
+                self.mb = max(self.mb, rss_mb())
+                time.sleep(0.005)
+
+        self._thread = threading.Thread(target=sample, daemon=True)
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join()
 
 
 def main() -> int:
@@ -40,6 +67,8 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     ap.add_argument("--work", type=Path, default=None, help="dataset / keyframe cache directory")
     ap.add_argument("--restart", action="store_true", help="resume a new server from the store instead")
+    ap.add_argument("--new-anchor", action="store_true",
+                    help="then one loop under names that sort first: every cluster's anchor changes")
     args = ap.parse_args()
     work = args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}"
     kfs = _keyframes(work, args.preset, args.seed)
@@ -65,6 +94,18 @@ def main() -> int:
                     srv.update()
         srv.update()
         report(f"{fed} keyframes, {len(srv.segments())} segments")
+        if args.new_anchor:
+            for kf in stream:  # "A..." sorts before "L...": each cluster's new anchor
+                srv.add_keyframe(dataclasses.replace(kf, segment_id=f"A_{kf.segment_id}",
+                                                     stamp_ns=kf.stamp_ns + args.loops * span_ns))
+            for what in ("update with the new anchors", "next update"):
+                t0 = time.perf_counter()
+                with PeakRss() as peak:
+                    r = srv.update()
+                report(f"{what} in {time.perf_counter() - t0:.1f} s, peak RSS {peak.mb:.0f} MB "
+                       f"({r.stats['segments_frozen']} frozen)")
+            srv.close()
+            return 0
         if args.restart:
             srv.close()
             del srv

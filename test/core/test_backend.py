@@ -123,3 +123,59 @@ def test_a_free_segment_that_reaches_no_fixed_one_is_held_not_left_floating():
     sol = PoseGraphBackend().solve("A", {"B": _odom(B)}, [], {"B": _warm_start(A, B)},
                                    fixed={"A": _odom(A)})
     np.testing.assert_allclose(sol.poses["B"], _warm_start(A, B)[None] @ _odom(B), atol=1e-6)
+
+
+def test_a_rigid_group_frozen_in_another_frame_is_placed_by_one_pose():
+    """B frozen in another cluster's frame (30 m and 40 deg away), A fixed: one T_map_group
+    puts B where the joint solve has it, its shape untouched, a wrong closure down-weighted."""
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    joint = PoseGraphBackend().solve("A", odom, closures, {"B": _warm_start(A, B)})
+    X = make_T(rot_z(0.7), [30.0, -12.0, 0.0])  # T_frame_map: B's poses in the other frame
+    P = X[None] @ joint.poses["B"]
+    bad = ClosureFactor("A", 40, "B", 10, inv_T(A.T_world_kf[10]) @ B.T_world_kf[10])  # 150 m off
+    G0 = make_T(rot_z(0.05), [2.0, -1.0, 0.0]) @ inv_T(X)  # the spanning tree's rough guess
+    sol = PoseGraphBackend().solve("A", {}, closures + [bad], {}, fixed={"A": joint.poses["A"]},
+                                   groups={"g": {"B": P}}, init_T_map_group={"g": G0})
+    np.testing.assert_allclose(sol.T_map_group["g"], inv_T(X), atol=0.02)
+    assert np.abs(sol.poses["B"][:, :3, 3] - joint.poses["B"][:, :3, 3]).max() < 0.1
+    np.testing.assert_allclose(inv_T(sol.poses["B"][0])[None] @ sol.poses["B"], inv_T(P[0])[None] @ P,
+                               atol=1e-9)  # rigid
+    assert sol.residuals_m[bad.key()] > 50.0 and set(sol.T_map_odom) == set()
+
+
+def test_a_free_anchor_places_a_rigid_group_and_a_group_without_closures_is_held():
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    joint = PoseGraphBackend().solve("A", odom, closures, {"B": _warm_start(A, B)})
+    X = make_T(rot_z(-1.2), [-50.0, 8.0, 0.0])
+    groups = {"g": {"A": X[None] @ joint.poses["A"]}}
+    sol = PoseGraphBackend().solve("B", {"B": odom["B"]}, closures, {}, groups=groups)  # G from identity
+    np.testing.assert_allclose(sol.poses["B"][0], odom["B"][0], atol=1e-6)  # the anchor's prior
+    rel = inv_T(sol.poses["A"][:60]) @ sol.poses["B"][:60]
+    rel_joint = inv_T(joint.poses["A"][:60]) @ joint.poses["B"][:60]
+    assert np.abs(rel[:, :3, 3] - rel_joint[:, :3, 3]).max() < 0.1
+    G0 = make_T(rot_z(0.3), [5.0, 0.0, 0.0])
+    held = PoseGraphBackend().solve("B", {"B": odom["B"]}, [], {}, groups=groups, init_T_map_group={"g": G0})
+    np.testing.assert_allclose(held.T_map_group["g"], G0, atol=1e-6)
+
+
+def test_a_rigid_group_reached_only_through_another_group_is_placed():
+    """B split in two groups in two other frames; only B1 has closures to the fixed A, B2
+    one closure to B1 (a group-group factor)."""
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    joint = PoseGraphBackend().solve("A", odom, closures, {"B": _warm_start(A, B)})
+    PB = joint.poses["B"]
+    X, Y = make_T(rot_z(0.7), [30.0, -12.0, 0.0]), make_T(rot_z(-2.0), [-5.0, 60.0, 1.0])
+    groups = {"g": {"B1": X[None] @ PB[:40]}, "h": {"B2": Y[None] @ PB[40:]}}
+    mine = [ClosureFactor("A", c.idx_a, "B1", c.idx_b, c.T_a_b) for c in closures if c.idx_b < 40]
+    mine.append(ClosureFactor("B1", 39, "B2", 0, inv_T(PB[39]) @ PB[40]))
+    init = {"g": make_T(rot_z(0.05), [2.0, -1.0, 0.0]) @ inv_T(X), "h": make_T(rot_z(-0.05), [0, 3.0, 0]) @ inv_T(Y)}
+    sol = PoseGraphBackend().solve("A", {}, mine, {}, fixed={"A": joint.poses["A"]}, groups=groups,
+                                   init_T_map_group=init)
+    np.testing.assert_allclose(sol.T_map_group["h"], inv_T(Y), atol=0.02)
+    assert np.abs(sol.poses["B2"][:, :3, 3] - PB[40:, :3, 3]).max() < 0.1

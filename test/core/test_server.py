@@ -190,17 +190,19 @@ def _corrupt_registration(monkeypatch, pair: tuple[str, str]) -> None:
     monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
 
 
-def _spy_on_graphs(monkeypatch, fixed_seen: list | None = None) -> list[list]:
+def _spy_on_graphs(monkeypatch, fixed_seen: list | None = None, groups_seen: list | None = None) -> list[list]:
     """The closure factors of every pose-graph solve, in call order (and the fixed
-    segments of each into ``fixed_seen``)."""
+    segments of each into ``fixed_seen``, its rigid groups' segments into ``groups_seen``)."""
     seen: list[list] = []
     real = server_mod.PoseGraphBackend.solve
 
-    def spy(self, anchor, odom, closures, init, fixed=None):
+    def spy(self, anchor, odom, closures, init, fixed=None, groups=None, init_T_map_group=None):
         seen.append(list(closures))
         if fixed_seen is not None:
             fixed_seen.append(sorted(fixed or {}))
-        return real(self, anchor, odom, closures, init, fixed)
+        if groups_seen is not None:
+            groups_seen.append({g: sorted(m) for g, m in (groups or {}).items()})
+        return real(self, anchor, odom, closures, init, fixed, groups, init_T_map_group)
 
     monkeypatch.setattr(server_mod.PoseGraphBackend, "solve", spy)
     return seen
@@ -317,6 +319,60 @@ def test_settled_segments_beyond_max_optimized_segments_are_frozen_and_thaw_when
     assert len(r.poses[frozen]) == len(segs[frozen].keyframes)
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+
+
+def test_frozen_segments_stay_frozen_as_one_rigid_group_when_the_anchor_changes(
+        offline, monkeypatch, tmp_path):
+    """B and C merge first and freeze (cluster B, in B's frame); then A (a smaller id, the
+    new anchor) joins. B and C are not thawed: they move as one rigid group into A's
+    frame, A is placed against them, and from the next update on (a restart too) they
+    are fixed segments of cluster A. When A leaves again, B's frame is B's own again,
+    B and C still frozen."""
+    segs, ref = offline
+    fixed_seen: list = []
+    groups_seen: list = []
+    _spy_on_graphs(monkeypatch, fixed_seen, groups_seen)
+    config = ServerConfig(max_optimized_segments=1)
+    srv = MergeServer(config, store_path=tmp_path / "server.db")
+    for kf in _all_keyframes(segs, "BC"):
+        srv.add_keyframe(kf)
+    srv.update()
+    srv.update()  # settled: both freeze
+    r = srv.update()
+    assert fixed_seen[-1] == ["B", "C"] and r.clusters == [["B", "C"]]
+    rel_before = np.linalg.inv(r.poses["B"][0]) @ r.poses["C"]
+    for kf in _all_keyframes(segs, "A"):
+        srv.add_keyframe(kf)
+    r = srv.update()
+    assert r.clusters == [["A", "B", "C"]]
+    assert fixed_seen[-1] == [] and groups_seen[-1] == {"B": ["B", "C"]}  # not thawed
+    np.testing.assert_allclose(np.linalg.inv(r.poses["B"][0]) @ r.poses["C"], rel_before, atol=1e-9)
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+    assert r.stats["segments_frozen"] == 2
+    poses = {s: r.poses[s].copy() for s in "BC"}
+    srv.close()
+    srv = MergeServer(config, store_path=tmp_path / "server.db")
+    r = srv.update()
+    assert fixed_seen[-1] == ["B", "C"] and groups_seen[-1] == {}  # now in A's frame
+    for s in "BC":
+        np.testing.assert_array_equal(r.poses[s], poses[s])
+        assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+    # A's overlaps now fail: A leaves, and B's frame (B frozen in A's) is B's own again
+    real = server_mod.MergeServer._verify
+
+    def reject_a(self, h):
+        reg, T_rough, pairs = real(self, h)
+        if reg is not None and "A" in (h.seg_a, h.seg_b):
+            reg = dict(reg, accepted=False, reason="rejected by the test")
+        return reg, T_rough, pairs
+
+    monkeypatch.setattr(server_mod.MergeServer, "_verify", reject_a)
+    r = srv.update()
+    assert r.clusters == [["A"], ["B", "C"]] and fixed_seen[-1] == ["B", "C"]
+    np.testing.assert_allclose(r.T_map_odom["B"], np.eye(4), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.inv(r.poses["B"][0]) @ r.poses["C"], rel_before, atol=1e-9)
+    srv.close()
 
 
 def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_they_grow(offline):

@@ -21,6 +21,15 @@ they fix the gauge instead of the anchor prior. A street's hundredth pass is
 then optimized against the earlier ones instead of jointly with all of them:
 the elimination's separators, and the memory of the Bayes tree, no longer
 grow with the square of the passes.
+
+Rigid groups: segments frozen in another map frame (that of a cluster which has
+since merged into this one, or of a former anchor) keep their shape; one Pose3
+per group, T_map_group, places them all. A closure from a group's keyframe to a
+free one is a between-factor on (T_map_group, free keyframe); one between a group
+and a fixed segment or another group constrains T_map_group alone, its noise
+carried into the group's tangent space by the adjoint so that the error is the
+same one a free keyframe would have. Two large clusters merging thus add one
+variable each, not every frozen keyframe back into the elimination.
 """
 
 from __future__ import annotations
@@ -93,11 +102,13 @@ class ClosureFactor:
 @dataclass
 class ClusterSolution:
     """T_map_odom per free segment, optimized keyframe poses (n, 4, 4) per segment
-    (T_map_keyframe, fixed ones included), and each closure's translation residual [m]."""
+    (T_map_keyframe, fixed and grouped ones included), each closure's translation
+    residual [m], and T_map_group per rigid group."""
 
     T_map_odom: dict[str, np.ndarray]
     poses: dict[str, np.ndarray]
     residuals_m: dict[tuple[str, int, str, int], float] = field(default_factory=dict)
+    T_map_group: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor) -> float:
@@ -119,16 +130,24 @@ def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
     return make_T(R, t)
 
 
-def _ungauged(odom: dict[str, np.ndarray], closures: list[ClosureFactor],
-              fixed: dict[str, np.ndarray]) -> list[str]:
-    """With fixed segments: the smallest free segment of each group of free segments
-    that no closure ties to a fixed one (such a group would float)."""
+def _ungauged(anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
+              fixed: dict[str, np.ndarray], group_of: dict[str, str]) -> list[str]:
+    """The first variable (a free segment, else a rigid group) of each connected set of
+    variables that no closure ties to a fixed segment, nor, without fixed ones, holds
+    the anchor (such a set would float)."""
+    def node(seg: str) -> str:
+        return "\0" + group_of[seg] if seg in group_of else seg  # "\0": a group, sorted last
+
+    links, tied = {}, set()
+    for c in closures:
+        if c.seg_a in fixed or c.seg_b in fixed:
+            tied.update(node(s) for s in (c.seg_a, c.seg_b) if s not in fixed)
+        else:
+            links[(node(c.seg_a), node(c.seg_b))] = 1.0
     if not fixed:
-        return []
-    links = {(c.seg_a, c.seg_b): 1.0 for c in closures if c.seg_a not in fixed and c.seg_b not in fixed}
-    tied = {c.seg_b if c.seg_a in fixed else c.seg_a for c in closures
-            if (c.seg_a in fixed) != (c.seg_b in fixed)}
-    return [g[0] for g in connected_components(sorted(odom), links) if not tied & set(g)]
+        tied.add(anchor)
+    nodes = sorted(set(odom) | {node(s) for s in group_of})
+    return [g[0] for g in connected_components(nodes, links) if not tied & set(g)]
 
 
 class _State:
@@ -137,6 +156,8 @@ class _State:
         self.n: dict[str, int] = {}
         self.closures: set[tuple[str, int, str, int]] = set()
         self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
+        self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
+        self.group_slots: dict[str, int] = {}
         self.isam = None
         self.estimate = None
 
@@ -160,7 +181,7 @@ class PoseGraphBackend:
                else gtsam.noiseModel.mEstimator.Huber).Create(c.robust_k)
         closure = gtsam.noiseModel.Robust.Create(est, base)
         prior = gtsam.noiseModel.Isotropic.Sigma(6, c.prior_sigma)
-        return odom, closure, prior
+        return odom, closure, prior, est
 
     @staticmethod
     def _key(slot: int, index: int) -> int:
@@ -177,43 +198,87 @@ class PoseGraphBackend:
 
     def solve(self, anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
               init_T_map_odom: dict[str, np.ndarray],
-              fixed: dict[str, np.ndarray] | None = None) -> ClusterSolution:
-        """Optimize the cluster whose segments are ``odom``'s keys (plus ``fixed``'s).
+              fixed: dict[str, np.ndarray] | None = None,
+              groups: dict[str, dict[str, np.ndarray]] | None = None,
+              init_T_map_group: dict[str, np.ndarray] | None = None) -> ClusterSolution:
+        """Optimize the cluster whose segments are ``odom``'s keys (plus ``fixed``'s and
+        ``groups``').
 
         odom: segment -> (n, 4, 4) T_odom_keyframe (a growing prefix across calls);
         init_T_map_odom: warm start per segment (the anchor's is ignored: identity).
         fixed: segment -> (n, 4, 4) T_map_keyframe held constant (frozen segments;
         their odometry is not needed). Every free segment must reach a fixed one
         through the closures when ``fixed`` is not empty (they carry the gauge).
+        groups: rigid group -> segment -> (n, 4, 4) T_group_keyframe (segments frozen
+        in another frame), placed by one T_map_group each, warm-started at
+        ``init_T_map_group`` (identity where missing). Without fixed segments the
+        anchor's first keyframe carries the gauge, so the anchor must then be free.
         While the cluster stays incremental, a closure already in the graph (same
         keyframe pair) keeps its first measurement; a rebuild uses the current ones.
         """
         import gtsam
 
-        fixed = fixed or {}
+        fixed, groups, init_T_map_group = fixed or {}, groups or {}, init_T_map_group or {}
+        group_of = {seg: g for g, members in groups.items() for seg in members}
+        if not fixed and groups and anchor not in odom:
+            raise ValueError(f"cluster {anchor}: without fixed segments the anchor must be free")
         st = self._states.get(anchor)
-        # closures between two fixed segments constrain nothing: evaluated only
-        graph_closures = [c for c in closures if not (c.seg_a in fixed and c.seg_b in fixed)]
+        # closures within the constants (fixed, or one rigid group) constrain nothing: evaluated only
+        graph_closures = [c for c in closures if not (
+            (c.seg_a in fixed and c.seg_b in fixed)
+            or (c.seg_a in group_of and group_of[c.seg_a] == group_of.get(c.seg_b)))]
         keys = {c.key() for c in graph_closures}
         fixed_n = {s: len(P) for s, P in fixed.items()}
+        groups_n = {g: {s: len(P) for s, P in m.items()} for g, m in groups.items()}
         incremental = (
             st is not None and set(st.slots) == set(odom) and st.fixed == fixed_n
+            and st.groups == groups_n
             and all(len(odom[s]) >= st.n[s] for s in odom) and st.closures <= keys
         )
-        odom_noise, closure_noise, prior_noise = self._noises()
+        odom_noise, closure_noise, prior_noise, robust = self._noises()
+        closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
 
-        def add_closure(graph, slots, c: ClosureFactor) -> None:
-            if c.seg_a in fixed:  # T_map_b = T_map_a(fixed) T_a_b
-                graph.add(gtsam.PriorFactorPose3(self._key(slots[c.seg_b], c.idx_b),
-                                                 gtsam.Pose3(fixed[c.seg_a][c.idx_a] @ c.T_a_b),
-                                                 closure_noise))
-            elif c.seg_b in fixed:  # T_map_a = T_map_b(fixed) T_a_b^-1
-                graph.add(gtsam.PriorFactorPose3(self._key(slots[c.seg_a], c.idx_a),
-                                                 gtsam.Pose3(fixed[c.seg_b][c.idx_b] @ inv_T(c.T_a_b)),
+        def carried_noise(T_lever: np.ndarray):
+            """The closure noise of a keyframe at T_lever in a variable's frame: the error
+            whitened as at the keyframe (Log(X^-1 E X) = Ad_{X^-1} Log(E))."""
+            R = np.diag(1.0 / closure_sigmas) @ gtsam.Pose3(T_lever).inverse().AdjointMap()
+            return gtsam.noiseModel.Robust.Create(robust, gtsam.noiseModel.Gaussian.SqrtInformation(R))
+
+        def add_closure(graph, st: _State, c: ClosureFactor) -> None:
+            a, b = c.seg_a, c.seg_b
+            ga, gb = group_of.get(a), group_of.get(b)
+            if ga is not None or gb is not None:
+                if b not in fixed and gb is None:  # group - free: T_map_b = G P_a T_a_b
+                    graph.add(gtsam.BetweenFactorPose3(
+                        self._group_key(st, ga), self._key(st.slots[b], c.idx_b),
+                        gtsam.Pose3(groups[ga][a][c.idx_a] @ c.T_a_b), closure_noise))
+                elif a not in fixed and ga is None:  # free - group: T_map_a = G P_b T_a_b^-1
+                    graph.add(gtsam.BetweenFactorPose3(
+                        self._group_key(st, gb), self._key(st.slots[a], c.idx_a),
+                        gtsam.Pose3(groups[gb][b][c.idx_b] @ inv_T(c.T_a_b)), closure_noise))
+                elif gb is None:  # group - fixed: F_b = G P_a T_a_b
+                    Q = groups[ga][a][c.idx_a] @ c.T_a_b
+                    graph.add(gtsam.PriorFactorPose3(self._group_key(st, ga),
+                                                     gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(Q)), carried_noise(Q)))
+                else:  # fixed or group - group: G_b P_b = G_a P_a T_a_b (G_a = I when fixed)
+                    Pb = groups[gb][b][c.idx_b]
+                    Pa = fixed[a][c.idx_a] if ga is None else groups[ga][a][c.idx_a]
+                    M = gtsam.Pose3(Pa @ c.T_a_b @ inv_T(Pb))
+                    if ga is None:
+                        graph.add(gtsam.PriorFactorPose3(self._group_key(st, gb), M, carried_noise(Pb)))
+                    else:
+                        graph.add(gtsam.BetweenFactorPose3(self._group_key(st, ga), self._group_key(st, gb),
+                                                           M, carried_noise(Pb)))
+            elif a in fixed:  # T_map_b = T_map_a(fixed) T_a_b
+                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[b], c.idx_b),
+                                                 gtsam.Pose3(fixed[a][c.idx_a] @ c.T_a_b), closure_noise))
+            elif b in fixed:  # T_map_a = T_map_b(fixed) T_a_b^-1
+                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[a], c.idx_a),
+                                                 gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(c.T_a_b)),
                                                  closure_noise))
             else:
-                graph.add(gtsam.BetweenFactorPose3(self._key(slots[c.seg_a], c.idx_a),
-                                                   self._key(slots[c.seg_b], c.idx_b),
+                graph.add(gtsam.BetweenFactorPose3(self._key(st.slots[a], c.idx_a),
+                                                   self._key(st.slots[b], c.idx_b),
                                                    gtsam.Pose3(c.T_a_b), closure_noise))
 
         if incremental:
@@ -234,7 +299,7 @@ class PoseGraphBackend:
             for c in graph_closures:
                 if c.key() in st.closures:
                     continue
-                add_closure(graph, st.slots, c)
+                add_closure(graph, st, c)
                 st.closures.add(c.key())
             if graph.size() > 0:
                 st.isam.update(graph, values)
@@ -245,6 +310,8 @@ class PoseGraphBackend:
             st = _State()
             st.slots = {s: k for k, s in enumerate(sorted(odom))}
             st.fixed = fixed_n
+            st.groups = groups_n
+            st.group_slots = {g: len(odom) + k for k, g in enumerate(sorted(groups))}
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             for s in sorted(odom):
@@ -261,13 +328,16 @@ class PoseGraphBackend:
                 st.n[s] = len(T)
                 if s == anchor and not fixed:
                     graph.add(gtsam.PriorFactorPose3(self._key(slot, 0), gtsam.Pose3(T[0]), prior_noise))
+            for g in sorted(groups):
+                values.insert(self._group_key(st, g), gtsam.Pose3(init_T_map_group.get(g, np.eye(4))))
             for c in sorted(graph_closures, key=lambda c: c.key()):
-                add_closure(graph, st.slots, c)
+                add_closure(graph, st, c)
                 st.closures.add(c.key())
-            for s in _ungauged(odom, graph_closures, fixed):  # (only a caller's slip leaves one)
-                log.warning("cluster %s: %s reaches no fixed segment; held at its warm start", anchor, s)
-                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[s], 0),
-                                                 values.atPose3(self._key(st.slots[s], 0)), prior_noise))
+            for v in _ungauged(anchor, odom, graph_closures, fixed, group_of):  # (only a caller's slip)
+                log.warning("cluster %s: %s reaches no fixed segment; held at its warm start", anchor,
+                            v.lstrip("\0"))
+                key = self._group_key(st, v[1:]) if v.startswith("\0") else self._key(st.slots[v], 0)
+                graph.add(gtsam.PriorFactorPose3(key, values.atPose3(key), prior_noise))
             ip = gtsam.ISAM2Params()
             ip.setRelinearizeThreshold(self.config.relinearize_threshold)
             ip.relinearizeSkip = 1
@@ -281,10 +351,13 @@ class PoseGraphBackend:
                     break  # converged: the next incremental update starts from a settled tree
             st.estimate = st.isam.calculateEstimate()
             self._states[anchor] = st
-        return self._solution(st, odom, closures, fixed)
+        return self._solution(st, odom, closures, fixed, groups)
+
+    def _group_key(self, st: _State, group: str) -> int:
+        return self._key(st.group_slots[group], 0)
 
     def _solution(self, st: _State, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
-                  fixed: dict[str, np.ndarray]) -> ClusterSolution:
+                  fixed: dict[str, np.ndarray], groups: dict[str, dict[str, np.ndarray]]) -> ClusterSolution:
         import gtsam
 
         keys = np.array(list(st.estimate.keys()), dtype=np.int64)
@@ -303,5 +376,8 @@ class PoseGraphBackend:
             poses[s] = X
             T_map_odom[s] = fit_T_map_odom(T, X)
         poses.update(fixed)  # (their T_map_odom is the caller's, fitted when it froze them)
+        T_map_group = {g: allT[np.searchsorted(keys, self._group_key(st, g))] for g in groups}
+        for g, members in groups.items():
+            poses.update((s, T_map_group[g] @ P) for s, P in members.items())
         res = {c.key(): closure_residual_m(poses, c) for c in closures}
-        return ClusterSolution(T_map_odom, poses, res)
+        return ClusterSolution(T_map_odom, poses, res, T_map_group)

@@ -110,8 +110,10 @@ class ServerConfig:
         elimination there, so jointly the pose graph's memory grows with the square
         of the passes; frozen, it stays that of this many. Overlaps between frozen
         segments are still checked against their poses. A frozen segment thaws
-        when it grows or leaves the cluster, and all of them when the cluster's
-        anchor (its map frame) changes. The frozen poses are stored, so a
+        when it grows or leaves the cluster. When the cluster's anchor (its map
+        frame) changes, as when two clusters merge, the segments frozen in the
+        former frame stay frozen as one rigid group, placed by a single pose in the
+        new one (automerge_core.backend). The frozen poses are stored, so a
         restarted server keeps them.
     """
 
@@ -565,8 +567,7 @@ class MergeServer:
                 w = overlap_weight(h.length_m, h.feature_distance, ccfg)
                 weights[(h.seg_a, h.seg_b)] = weights.get((h.seg_a, h.seg_b), 0.0) + w
             clusters = spectral_clusters(segs, weights, ccfg)
-            solution = self._solve(clusters, live, overlaps)
-            T_map_odom, poses, residuals = solution
+            T_map_odom, poses, residuals, frozen = self._solve(clusters, live, overlaps)
             # per cluster, the weakest overlap among those its optimized graph disagrees with
             weakest: dict[int, tuple[float, float, int]] = {}
             cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
@@ -596,7 +597,7 @@ class MergeServer:
                 contradicted[k] = f"contradicted by its cluster (median residual {-neg_r:.1f} m)"
                 by_residual.append(k)
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
-        self._freeze_settled(clusters, T_map_odom, poses)
+        self._freeze_settled(clusters, T_map_odom, poses, frozen)
         for s, seg in self._segments.items():
             if seg.n and self._settled(s):
                 seg.compact()  # settled; should it grow again, append() doubles from n
@@ -659,20 +660,35 @@ class MergeServer:
         return {seg for seg, w in contra_w.items()
                 if seg in live_w and w >= self.config.ambiguity_ratio * live_w[seg]}
 
-    def _frozen_in(self, anchor: str, members: list[str]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """The cluster's frozen segments (in its anchor's frame), less those that grew or left."""
-        return {s: (T, P) for s, (T, P) in self._frozen.get(anchor, {}).items()
-                if s in members and len(P) == self._segments[s].n}
+    def _frozen_in(self, anchor: str, members: list[str]):
+        """The cluster's frozen segments, less those that grew or left: those in its
+        anchor's frame, and the others by the frame (a former anchor) they froze in.
+        A former anchor's frame that holds the anchor becomes the anchor's (moved so
+        that the anchor's T_map_odom is the identity)."""
+        member = set(members)
+        by_frame: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
+        for frame, segs in self._frozen.items():
+            kept = {s: (T, P) for s, (T, P) in segs.items() if s in member and len(P) == self._segments[s].n}
+            if kept:
+                by_frame[frame] = kept
+        own = by_frame.pop(anchor, {})
+        holder = next((f for f, segs in by_frame.items() if anchor in segs), None)
+        if not own and holder is not None:
+            M = inv_T(by_frame[holder][anchor][0])
+            own = {s: (M @ T, M @ P) for s, (T, P) in by_frame.pop(holder).items()}
+        return own, by_frame
 
     def _freeze_settled(self, clusters: list[list[str]], T_map_odom: dict[str, np.ndarray],
-                        poses: dict[str, np.ndarray]) -> None:
+                        poses: dict[str, np.ndarray],
+                        frozen_in_solve: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]) -> None:
         """After an update: freeze the oldest settled segments of clusters that optimize
-        more than ``max_optimized_segments``, down to half of them."""
+        more than ``max_optimized_segments``, down to half of them. ``frozen_in_solve``:
+        anchor -> the segments the solve held frozen, in its frame."""
         cap = self.config.max_optimized_segments
         frozen_now: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
         for members in clusters:
             anchor = members[0]
-            frozen = dict(self._frozen_in(anchor, members))
+            frozen = dict(frozen_in_solve.get(anchor, {}))
             free = [s for s in members if s not in frozen]
             if len(free) > cap:
                 settled = sorted((s for s in free if self._settled(s)),
@@ -689,8 +705,10 @@ class MergeServer:
 
     def _solve(self, clusters: list[list[str]], live: list[int],
                overlaps: list[tuple[OverlapHypothesis, dict | None, np.ndarray]]):
-        """Pose graphs of the clusters; residuals: overlap index -> median closure residual."""
+        """Pose graphs of the clusters; residuals: overlap index -> median closure residual;
+        frozen: anchor -> frozen segment -> (T_map_odom, T_map_keyframe) in the solve's frame."""
         T_map_odom: dict[str, np.ndarray] = {}
+        frozen_out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
         poses: dict[str, np.ndarray] = {}
         residuals: dict[int, float] = {}
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
@@ -713,8 +731,19 @@ class MergeServer:
             init, tree = _spanning_tree(anchor, members, edges, self.config.clustering)
             in_graph = _graph_edges(edges, tree, self.config.max_graph_overlaps_per_segment,
                                     self.config.clustering)
-            frozen = self._frozen_in(anchor, members)
+            own, others = self._frozen_in(anchor, members)
+            frozen = dict(own)
+            for segs in others.values():
+                frozen.update(segs)
             odom = {s: self._segments[s].T[: self._segments[s].n] for s in members if s not in frozen}
+            # the tree places members relative to the anchor; the map frame has it at its frozen pose
+            C = own[anchor][0] if anchor in own else np.eye(4)
+            init = {s: C @ T for s, T in init.items()}
+            init_group = {}
+            for frame, segs in others.items():  # warm start: the tree's place of one member
+                ref = next((s for s in sorted(segs) if s in init), None)
+                if ref is not None:
+                    init_group[frame] = init[ref] @ inv_T(segs[ref][0])
             factors: list[ClosureFactor] = []
             owner: dict[tuple, int] = {}
             left_out: list[tuple[int, list[ClosureFactor]]] = []
@@ -728,10 +757,18 @@ class MergeServer:
                     continue
                 factors += mine
                 owner.update((f.key(), k) for f in mine)
-            sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in frozen.items()})
+            sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in own.items()},
+                                     {f: {s: P for s, (_, P) in segs.items()} for f, segs in others.items()},
+                                     init_group)
             T_map_odom.update(sol.T_map_odom)
-            T_map_odom.update((s, T) for s, (T, _) in frozen.items())
+            held = dict(own)
+            for frame, segs in others.items():  # re-expressed in this cluster's frame
+                G = sol.T_map_group[frame]
+                held.update((s, (G @ T, sol.poses[s])) for s, (T, _) in segs.items())
+            T_map_odom.update((s, T) for s, (T, _) in held.items())
             poses.update(sol.poses)
+            if held:
+                frozen_out[anchor] = held
             by_overlap: dict[int, list[float]] = {}
             for key, r in sol.residuals_m.items():
                 by_overlap.setdefault(owner[key], []).append(r)
@@ -740,7 +777,7 @@ class MergeServer:
             for k, rs in by_overlap.items():
                 residuals[k] = float(np.median(rs))
         self.backend.keep_only(anchors)
-        return T_map_odom, poses, residuals
+        return T_map_odom, poses, residuals, frozen_out
 
     def _result(self, segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                 contradicted, weights) -> MergeResult:
