@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
+
 import numpy as np
 import pytest
 
-from automerge_core.lcd import (LcdConfig, PairMatcher, edge_consistency, kmeans_1d,
+from automerge_core.lcd import (LcdConfig, OverlapHypothesis, PairMatcher, edge_consistency, kmeans_1d,
                                 ransac_edge_consistency, sequence_costs)
 
 from server_synth import scenario
@@ -58,6 +61,11 @@ def test_overlap_found_in_the_right_direction(other, direction):
     assert np.median(np.linalg.norm(wa - wb, axis=1)) < 5.0
     assert np.mean(np.linalg.norm(wa - wb, axis=1) < 10.0) > 0.9
     assert h.length_m > 100.0
+    back = OverlapHypothesis.from_record(json.loads(json.dumps(h.to_record())))  # as the store keeps it
+    for k in ("idx_a", "idx_b", "costs", "zones"):
+        np.testing.assert_array_equal(getattr(back, k), getattr(h, k), strict=True)  # dtype too
+    assert dataclasses.astuple(dataclasses.replace(back, idx_a=0, idx_b=0, costs=0, zones=0)) == \
+        dataclasses.astuple(dataclasses.replace(h, idx_a=0, idx_b=0, costs=0, zones=0))
 
 
 def test_disjoint_segments_and_scattered_lookalikes_give_nothing():

@@ -375,6 +375,40 @@ def test_frozen_segments_stay_frozen_as_one_rigid_group_when_the_anchor_changes(
     srv.close()
 
 
+def test_a_restarted_server_takes_settled_pairs_hypotheses_from_its_store(offline, tmp_path):
+    """Only the pairs of a segment that grew since (or in) the last update are matched
+    again after a restart; the result is the uninterrupted one."""
+    segs, ref = offline
+    held_back = segs["A"].keyframes[-1]
+    srv = MergeServer(ServerConfig(), store_path=tmp_path / "server.db")
+    for kf in _all_keyframes(segs):
+        if kf is not held_back:
+            srv.add_keyframe(kf)
+    srv.update()
+    srv.update()  # settled: the pairs' hypotheses go to the store
+    srv.close()
+    srv = MergeServer(ServerConfig(), store_path=tmp_path / "server.db")
+    r = srv.update()
+    assert r.stats["pairs_matching"] == 0
+    srv.add_keyframe(held_back)
+    srv.close()  # killed before the next update: A's pairs are not settled
+    srv = MergeServer(ServerConfig(), store_path=tmp_path / "server.db")
+    r = srv.update()
+    assert r.stats["pairs_matching"] == 3 and r.clusters == ref.clusters
+    assert [(o.seg_a, o.seg_b, o.direction, o.num_matches, o.status) for o in r.overlaps] == \
+        [(o.seg_a, o.seg_b, o.direction, o.num_matches, o.status) for o in ref.overlaps]
+    srv.update()
+    srv.close()
+    srv = MergeServer(ServerConfig(), store_path=tmp_path / "server.db")
+    r = srv.update()  # A settled at the last update: its pairs were stored then
+    assert r.stats["pairs_matching"] == 0
+    assert [(o.seg_a, o.seg_b, o.num_matches, o.status) for o in r.overlaps] == \
+        [(o.seg_a, o.seg_b, o.num_matches, o.status) for o in ref.overlaps]
+    for s in "BC":
+        np.testing.assert_allclose(r.T_map_odom[s], ref.T_map_odom[s], atol=1e-3)
+    srv.close()
+
+
 def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_they_grow(offline):
     segs, ref = offline
     srv = MergeServer(ServerConfig())

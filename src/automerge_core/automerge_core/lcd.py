@@ -127,6 +127,22 @@ class OverlapHypothesis:
     num_candidates: int
     zones: np.ndarray
 
+    _ARRAYS = ("idx_a", "idx_b", "costs", "zones")
+
+    def to_record(self) -> dict:
+        """JSON-ready and exact (arrays keep their dtypes): the store keeps settled pairs'."""
+        rec = {k: getattr(self, k) for k in ("seg_a", "seg_b", "direction", "length_m",
+                                             "feature_distance", "num_candidates")}
+        rec.update((k, [str(getattr(self, k).dtype), getattr(self, k).tolist()]) for k in self._ARRAYS)
+        return rec
+
+    @classmethod
+    def from_record(cls, rec: dict) -> OverlapHypothesis:
+        arrays = {k: np.asarray(rec[k][1], dtype=rec[k][0]) for k in cls._ARRAYS}
+        return cls(rec["seg_a"], rec["seg_b"], rec["direction"], length_m=float(rec["length_m"]),
+                   feature_distance=float(rec["feature_distance"]),
+                   num_candidates=int(rec["num_candidates"]), **arrays)
+
 
 def sequence_costs(D_ext: np.ndarray, length: int) -> np.ndarray:
     """Mean of ``D_ext`` along slope +1 windows of ``length`` cells.

@@ -298,12 +298,20 @@ class MergeServer:
         # cluster anchor -> frozen segment -> (T_map_odom, (n, 4, 4) T_map_keyframe)
         self._frozen: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = self.store.frozen()
         self._n_at_update: dict[str, int] = {}  # keyframes per segment at the previous update
+        self._stored_pairs: set[tuple[str, str]] = set()  # pairs with hypotheses in the store
         replayed = self.store.keyframes()
         for kf in replayed:
             self._admit(kf)
         if replayed:
             log.info("resumed %d keyframes of %d segments from %s", len(replayed),
                      len(self._segments), store_path)
+        # segments settled at the last update, unchanged since: their pairs are not matched again
+        self._n_at_update = {s: n for s, n in self.store.get_meta("settled_n", {}).items()
+                             if s in self._segments and self._segments[s].n == n}
+        for a, b, n_a, n_b, records in self.store.hypotheses():
+            self._stored_pairs.add((a, b))
+            if self._n_at_update.get(a) == n_a and self._n_at_update.get(b) == n_b:
+                self._hypotheses[(a, b)] = [OverlapHypothesis.from_record(r) for r in records]
 
     # -- input ------------------------------------------------------------------------------
     def _reject(self, reason: str, kf: object) -> bool:
@@ -474,7 +482,9 @@ class MergeServer:
         update. Matchers live only while one of their segments grows: a settled pair keeps
         just its hypotheses (if any), so the memory of the pairs is that of the growing
         segments', not the square of all segments; a pair whose segment grows again is
-        matched afresh (the same costs, all recomputed)."""
+        matched afresh (the same costs, all recomputed). Settled pairs' hypotheses are
+        stored, so a restarted server matches again only the pairs of the segments that
+        grew in or after the last update, not every pair."""
         L = self.config.lcd.sequence_length
         ready = [s for s in segs if self._segments[s].n >= L]
         grew = {s for s in ready if not self._settled(s)}
@@ -493,8 +503,26 @@ class MergeServer:
                         self._hypotheses[(a, b)] = hyps
                     else:
                         self._hypotheses.pop((a, b), None)
-        for pair in [k for k in self._matchers if k[0] not in grew and k[1] not in grew]:
-            del self._matchers[pair]  # settled
+        settled = [k for k in self._matchers if k[0] not in grew and k[1] not in grew]
+        for pair in settled:
+            del self._matchers[pair]
+        with self.store.transaction():  # their hypotheses are final until a segment grows
+            self._store_hypotheses(settled)
+            self.store.set_meta("settled_n", {s: self._segments[s].n for s in segs if self._settled(s)})
+
+    def _store_hypotheses(self, pairs: list[tuple[str, str]]) -> None:
+        """Settled pairs' hypotheses into the store, with the keyframe counts they hold for
+        (a restarted server takes them instead of matching the pairs again)."""
+        rows, dropped = [], []
+        for a, b in pairs:
+            if (a, b) in self._hypotheses:
+                rows.append((a, b, self._segments[a].n, self._segments[b].n,
+                             [h.to_record() for h in self._hypotheses[(a, b)]]))
+                self._stored_pairs.add((a, b))
+            elif (a, b) in self._stored_pairs:
+                dropped.append((a, b))
+                self._stored_pairs.discard((a, b))
+        self.store.put_hypotheses(rows, dropped)
 
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
@@ -644,6 +672,8 @@ class MergeServer:
                     self._hypotheses[pair] = kept
                 else:
                     del self._hypotheses[pair]
+            with self.store.transaction():
+                self._store_hypotheses(sorted({(hyps[k].seg_a, hyps[k].seg_b) for k in forget}))
         return [o for o in out if o is not None]
 
     def _ambiguous(self, overlaps, live: list[int], contradicted: list[int]) -> set[str]:

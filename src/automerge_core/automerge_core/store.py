@@ -3,10 +3,12 @@
 Everything the server receives is written (and committed) as it arrives:
 keyframes (descriptor blobs, poses, stamps, model), sub-map geometry, the
 cached results of sub-map registrations (the expensive step), the rejection
-counters, the latest closure ledger and weights, and the frozen segments'
-poses (so that a restarted server does not solve a large cluster whole). A
-server reopened on the same file replays the keyframes and reuses the cached
-registrations, so it reaches the same result without recomputing the ICP.
+counters, the latest closure ledger and weights, the frozen segments'
+poses (so that a restarted server does not solve a large cluster whole), and
+the overlap hypotheses of settled pairs with the keyframe counts they hold for
+(so that it does not match every pair again). A server reopened on the same
+file replays the keyframes and reuses the cached registrations, so it reaches
+the same result without recomputing the ICP.
 """
 
 from __future__ import annotations
@@ -45,6 +47,8 @@ CREATE TABLE IF NOT EXISTS weights (a TEXT NOT NULL, b TEXT NOT NULL, w REAL NOT
     PRIMARY KEY (a, b));
 CREATE TABLE IF NOT EXISTS frozen (segment_id TEXT PRIMARY KEY, anchor TEXT NOT NULL,
     T_map_odom BLOB NOT NULL, poses BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS hypotheses (seg_a TEXT NOT NULL, seg_b TEXT NOT NULL,
+    n_a INTEGER NOT NULL, n_b INTEGER NOT NULL, records TEXT NOT NULL, PRIMARY KEY (seg_a, seg_b));
 """
 
 
@@ -178,3 +182,15 @@ class KeyframeStore:
             out.setdefault(anchor, {})[seg] = (np.frombuffer(T, np.float64).reshape(4, 4).copy(),
                                                np.frombuffer(P, np.float64).reshape(-1, 4, 4).copy())
         return out
+
+    # -- settled pairs' overlap hypotheses ---------------------------------------------------
+    def put_hypotheses(self, rows: list[tuple[str, str, int, int, list[dict]]],
+                       dropped: list[tuple[str, str]]) -> None:
+        """(seg_a, seg_b, n_a, n_b, records) replace a pair's; ``dropped`` pairs are removed."""
+        self.db.executemany("INSERT OR REPLACE INTO hypotheses VALUES (?, ?, ?, ?, ?)",
+                            [(a, b, int(na), int(nb), json.dumps(r)) for a, b, na, nb, r in rows])
+        self.db.executemany("DELETE FROM hypotheses WHERE seg_a = ? AND seg_b = ?", dropped)
+
+    def hypotheses(self) -> list[tuple[str, str, int, int, list[dict]]]:
+        return [(a, b, na, nb, json.loads(r)) for a, b, na, nb, r in self.db.execute(
+            "SELECT seg_a, seg_b, n_a, n_b, records FROM hypotheses ORDER BY seg_a, seg_b")]
