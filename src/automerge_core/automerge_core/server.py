@@ -216,7 +216,8 @@ class MergeResult:
     T_map_odom: segment id -> (4, 4) pose of its odometry frame in its cluster's map.
     poses: segment id -> (n, 4, 4) optimized keyframe poses T_map_keyframe.
     stamps_ns: segment id -> (n,) keyframe stamps.
-    closures, overlaps: the ledger (every candidate, accepted or not).
+    closures, overlaps: the ledger (every candidate, accepted or not); the closure
+        records (one per matched keyframe pair) are built on first use.
     weights: (a, b) with a < b -> w_ab of the accepted, uncontradicted overlaps.
     overlap_m: (a, b) -> summed length of those overlaps [m].
     revision: increments on every update.
@@ -230,12 +231,26 @@ class MergeResult:
     T_map_odom: dict[str, np.ndarray]
     poses: dict[str, np.ndarray]
     stamps_ns: dict[str, np.ndarray]
-    closures: list[ClosureRecord]
     overlaps: list[OverlapRecord]
     weights: dict[tuple[str, str], float]
     overlap_m: dict[tuple[str, str], float]
     stats: dict[str, int]
     needed_geometry: list[tuple[str, int]]
+    matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)  # per overlap
+    _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def closures(self) -> list[ClosureRecord]:
+        # Lazily: at city scale hundreds of thousands of small records per update, and
+        # building them all each time leaves the object allocator's arenas fragmented.
+        if self._closures is None:
+            self._closures = [
+                ClosureRecord(o.seg_a, i, int(self.stamps_ns[o.seg_a][i]), o.seg_b, j,
+                              int(self.stamps_ns[o.seg_b][j]), o.direction, c, int(z), o.fitness,
+                              o.rmse_m, o.length_m, o.weight, o.accepted, o.status, o.reason)
+                for o, h in zip(self.overlaps, self.matches)
+                for i, j, c, z in zip(h.idx_a.tolist(), h.idx_b.tolist(), h.costs.tolist(), h.zones.tolist())]
+        return self._closures
 
 
 class _Segment:
@@ -812,11 +827,9 @@ class MergeServer:
     def _result(self, segs, clusters, cluster_of, T_map_odom, poses, overlaps, accepted,
                 contradicted, weights) -> MergeResult:
         ccfg = self.config.clustering
-        closures: list[ClosureRecord] = []
         orecs: list[OverlapRecord] = []
         acc = set(accepted)
         for k, (h, reg, T_rough) in enumerate(overlaps):
-            A, B = self._segments[h.seg_a], self._segments[h.seg_b]
             w = overlap_weight(h.length_m, h.feature_distance, ccfg)
             if reg is None:
                 status, reason, ok = "pending_geometry", "waiting for sub-map geometry", False
@@ -832,10 +845,6 @@ class MergeServer:
             orecs.append(OverlapRecord(h.seg_a, h.seg_b, h.direction, len(h.idx_a), h.length_m,
                                        h.feature_distance, w if ok else 0.0, T_a_b, fit, rmse, ok,
                                        status, reason))
-            for i, j, c, z in zip(h.idx_a.tolist(), h.idx_b.tolist(), h.costs.tolist(), h.zones.tolist()):
-                closures.append(ClosureRecord(h.seg_a, i, int(A.stamps[i]), h.seg_b, j, int(B.stamps[j]),
-                                              h.direction, c, int(z), fit, rmse, h.length_m, w if ok else 0.0,
-                                              ok, status, reason))
         overlap_m: dict[tuple[str, str], float] = {}
         for o in orecs:
             if o.accepted:
@@ -844,14 +853,14 @@ class MergeServer:
         stats = dict(self.stats)
         stats["segments"] = len(segs)
         stats["clusters"] = len(clusters)
-        stats["closures_accepted"] = sum(c.accepted for c in closures)
-        stats["closures_rejected"] = len(closures) - stats["closures_accepted"]
+        stats["closures_accepted"] = sum(o.num_matches for o in orecs if o.accepted)
+        stats["closures_rejected"] = sum(o.num_matches for o in orecs) - stats["closures_accepted"]
         stats["segments_frozen"] = sum(len(f) for f in self._frozen.values())  # as of the next update
         stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
         stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(overlaps)  # not forgotten
-        return MergeResult(self._revision, clusters, cluster_of, T_map_odom, poses, stamps, closures,
-                           orecs, dict(sorted(weights.items())), dict(sorted(overlap_m.items())), stats,
-                           self.needed_geometry())
+        return MergeResult(self._revision, clusters, cluster_of, T_map_odom, poses, stamps, orecs,
+                           dict(sorted(weights.items())), dict(sorted(overlap_m.items())), stats,
+                           self.needed_geometry(), [h for h, _, _ in overlaps])
 
     def close(self) -> None:
         """Close the store (the server object is unusable afterwards)."""

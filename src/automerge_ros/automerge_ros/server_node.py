@@ -9,7 +9,8 @@ Publishes   /automerge/geometry_requests (only for keyframes it must verify),
             /<agent>/automerge/acks (DescriptorAck: what it holds of the agent, every update),
             /automerge/status (MergeStatus),
             /automerge/merged_map (PointCloud2: the largest cluster's verified sub-maps),
-            /automerge/loop_closures (std_msgs/String, JSON ledger of closures).
+            /automerge/loop_closures (std_msgs/String, JSON ledger of closures; only while
+            someone subscribes: at city scale it is large).
 Service     /automerge/save_results (SaveResults): write the offline outputs.
 
 The node is an adapter around automerge_core.server.MergeServer; the store file
@@ -238,14 +239,15 @@ class ServerNode(Node):
         msg.edge_weight = [float(w) for _, _, w in edges]
         overlap = getattr(r, "overlap_m", {})
         msg.edge_overlap_m = [float(overlap.get((a, b), 0.0)) for a, b, _ in edges]
-        msg.closures_accepted = sum(1 for c in r.closures if c.accepted)
-        msg.closures_rejected = sum(1 for c in r.closures if not c.accepted)
+        msg.closures_accepted = r.stats["closures_accepted"]
+        msg.closures_rejected = r.stats["closures_rejected"]
         msg.messages_rejected = int(sum(self._rejected.values()) + sum(self.server.rejected.values()))
         msg.num_clusters = len(r.clusters)
         msg.geometry_pending = len(r.needed_geometry)
         msg.revision = int(r.revision)
         self.pub_status.publish(msg)
-        self.pub_ledger.publish(String(data=json.dumps([c.to_dict() for c in r.closures])))
+        if self.pub_ledger.get_subscription_count():  # at city scale a large message: only when heard
+            self.pub_ledger.publish(String(data=json.dumps([c.to_dict() for c in r.closures])))
 
     def _publish_map(self) -> None:
         """The largest cluster's map, from the sub-maps the server holds (those it verified)."""
