@@ -218,6 +218,7 @@ class MergeResult:
     stamps_ns: segment id -> (n,) keyframe stamps.
     closures, overlaps: the ledger (every candidate, accepted or not); the closure
         records (one per matched keyframe pair) are built on first use.
+    matches: per overlap, the hypothesis whose keyframe matches its closures are.
     weights: (a, b) with a < b -> w_ab of the accepted, uncontradicted overlaps.
     overlap_m: (a, b) -> summed length of those overlaps [m].
     revision: increments on every update.
@@ -236,7 +237,7 @@ class MergeResult:
     overlap_m: dict[tuple[str, str], float]
     stats: dict[str, int]
     needed_geometry: list[tuple[str, int]]
-    matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)  # per overlap
+    matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)
     _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
 
     @property
