@@ -25,7 +25,6 @@ import dataclasses
 import gc
 import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -34,25 +33,18 @@ sys.path.insert(0, str(HERE))
 
 
 class PeakRss:
-    """Highest resident memory [MB] seen while the block runs (sampled every 5 ms)."""
+    """Highest resident memory [MB] while the block runs: the kernel's high-water mark
+    (VmHWM), reset on entry through /proc/self/clear_refs (Linux), so that it also
+    sees peaks inside C++ calls that hold the GIL."""
 
     def __enter__(self):
-        from soak_server import rss_mb
-
-        self.mb, self._stop = 0.0, threading.Event()
-
-        def sample() -> None:
-            while not self._stop.is_set():
-                self.mb = max(self.mb, rss_mb())
-                time.sleep(0.005)
-
-        self._thread = threading.Thread(target=sample, daemon=True)
-        self._thread.start()
+        Path("/proc/self/clear_refs").write_text("5")
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._thread.join()
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                self.mb = int(line.split()[1]) / 1024
 
 
 def main() -> int:
