@@ -313,19 +313,18 @@ class MergeServer:
         self._revision: int = int(self.store.get_meta("revision", 0))
         # cluster anchor -> frozen segment -> (T_map_odom, (n, 4, 4) T_map_keyframe)
         self._frozen: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = self.store.frozen()
-        self._n_at_update: dict[str, int] = {}  # keyframes per segment at the previous update
-        self._stored_pairs: set[tuple[str, str]] = set()  # pairs with hypotheses in the store
         replayed = self.store.keyframes()
         for kf in replayed:
             self._admit(kf)
         if replayed:
             log.info("resumed %d keyframes of %d segments from %s", len(replayed),
                      len(self._segments), store_path)
-        # segments settled at the last update, unchanged since: their pairs are not matched again
-        self._n_at_update = {s: n for s, n in self.store.get_meta("settled_n", {}).items()
-                             if s in self._segments and self._segments[s].n == n}
+        # keyframes per segment at the previous update; after a restart only the segments
+        # settled then and unchanged since, whose pairs are not matched again
+        self._n_at_update: dict[str, int] = {
+            s: n for s, n in self.store.get_meta("settled_n", {}).items()
+            if s in self._segments and self._segments[s].n == n}
         for a, b, n_a, n_b, records in self.store.hypotheses():
-            self._stored_pairs.add((a, b))
             if self._n_at_update.get(a) == n_a and self._n_at_update.get(b) == n_b:
                 self._hypotheses[(a, b)] = [OverlapHypothesis.from_record(r) for r in records]
 
@@ -529,16 +528,10 @@ class MergeServer:
     def _store_hypotheses(self, pairs: list[tuple[str, str]]) -> None:
         """Settled pairs' hypotheses into the store, with the keyframe counts they hold for
         (a restarted server takes them instead of matching the pairs again)."""
-        rows, dropped = [], []
-        for a, b in pairs:
-            if (a, b) in self._hypotheses:
-                rows.append((a, b, self._segments[a].n, self._segments[b].n,
-                             [h.to_record() for h in self._hypotheses[(a, b)]]))
-                self._stored_pairs.add((a, b))
-            elif (a, b) in self._stored_pairs:
-                dropped.append((a, b))
-                self._stored_pairs.discard((a, b))
-        self.store.put_hypotheses(rows, dropped)
+        rows = [(a, b, self._segments[a].n, self._segments[b].n,
+                 [h.to_record() for h in self._hypotheses[(a, b)]])
+                for a, b in pairs if (a, b) in self._hypotheses]
+        self.store.put_hypotheses(rows, [pair for pair in pairs if pair not in self._hypotheses])
 
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
