@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from automerge_core.agent import AgentConfig, AgentPipeline, run_agent_on_bag
+from automerge_core.agent.pipeline import AgentConfig, AgentPipeline, run_agent_on_bag
 
 # SubmapDescriptor without the vector: header (~24 B + frame id), agent/segment ids
 # (~2 x 16 B), index, Pose (7 x 8 B), distance, model name, dim, yaw hint, CDR overhead.

@@ -26,7 +26,7 @@ import numpy as np
 
 from automerge_core.eval.synthetic import random_walk
 from automerge_core.geometry import inv_T, make_T, rot_z
-from automerge_core.server import MergeServer, ServerConfig
+from automerge_core.server.merge_server import MergeServer, ServerConfig
 from automerge_core.types import Keyframe
 
 

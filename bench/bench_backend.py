@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from automerge_core.backend import BackendConfig, ClosureFactor, PoseGraphBackend
+from automerge_core.server.backend import BackendConfig, ClosureFactor, PoseGraphBackend
 from automerge_core.geometry import inv_T, make_T, rot_z
 
 

@@ -29,11 +29,11 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation
 
-from automerge_core.agent import AgentConfig
+from automerge_core.agent.pipeline import AgentConfig
 from automerge_core.config import flatten, from_dict, load_yaml, to_dict, unflatten
 from automerge_core.eval.metrics import rigid_align
 from automerge_core.io.rosbag import iter_sensor_data
-from automerge_core.odometry import Odometry
+from automerge_core.agent.odometry import Odometry
 from automerge_core.types import Scan
 
 _UP = np.array([0.0, 0.0, 1.0])

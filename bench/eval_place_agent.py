@@ -37,7 +37,7 @@ def _record(work: Path, preset: str, seed: int) -> dict[str, np.ndarray]:
     if not (work / "ground_truth.json").exists():
         subprocess.run(["automerge", "sim", "--preset", preset, "--seed", str(seed), "--out", str(work)],
                        check=True)
-    from automerge_core.agent import AgentConfig, AgentPipeline, run_agent_on_bag
+    from automerge_core.agent.pipeline import AgentConfig, AgentPipeline, run_agent_on_bag
     from automerge_core.sim import load_ground_truth
 
     gt = load_ground_truth(work)

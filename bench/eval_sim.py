@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.eval.metrics import (cluster_ate, overlap_precision_recall, wrong_merges_from_poses)
-from automerge_core.server import MergeServer, ServerConfig
+from automerge_core.server.merge_server import MergeServer, ServerConfig
 
 
 def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None) -> dict:
@@ -40,7 +40,7 @@ def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None
     if not (work / "ground_truth.json").exists():
         subprocess.run(["automerge", "sim", "--preset", preset, "--seed", str(seed), "--out", str(work)],
                        check=True)
-    from automerge_core.agent import AgentConfig, run_agent_on_bag
+    from automerge_core.agent.pipeline import AgentConfig, run_agent_on_bag
 
     config = AgentConfig()
     if descriptor is not None:

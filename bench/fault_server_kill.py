@@ -51,8 +51,8 @@ from pathlib import Path
 
 import numpy as np
 
-from automerge_core.cli_demo import _config_dir, build_scenario, ensure_dataset
-from automerge_core.launcher import Launcher, ProcessSpec, Scenario
+from automerge_ros.launch.demo import _config_dir, build_scenario, ensure_dataset
+from automerge_ros.launch.launcher import Launcher, ProcessSpec, Scenario
 
 T_TOL_M = 0.05  # T_map_odom translation tolerance of "equal" [m]
 REPLAY_UPDATE_EVERY = (3, 5, 10, 20, 40)  # update schedules of the same-input never-killed servers
@@ -229,8 +229,8 @@ def _from_result(result, server, stored: list[tuple[str, int, int]]) -> dict:
 def summarize_store(store: Path, config_dir: Path, tmp: Path) -> dict:
     """The final state of an online run: its server store, copied and reopened (the cached
     registrations make this a replay, not a recomputation)."""
-    from automerge_core.offline import load_merge_config
-    from automerge_core.server import MergeServer
+    from automerge_core.offline.merge import load_merge_config
+    from automerge_core.server.merge_server import MergeServer
 
     tmp.mkdir(parents=True, exist_ok=True)
     copy = tmp / "server.db"
@@ -258,9 +258,9 @@ def replay_uninterrupted(store: Path, config_dir: Path, update_every: int = 10) 
     store in their arrival order (update() every ``update_every``), the geometry it asks
     for answered from that store. Isolates the server's restarts from the agents'
     run-to-run variance (online odometry and descriptors differ between runs)."""
-    from automerge_core.offline import load_merge_config
-    from automerge_core.server import MergeServer
-    from automerge_core.store import KeyframeStore
+    from automerge_core.offline.merge import load_merge_config
+    from automerge_core.server.merge_server import MergeServer
+    from automerge_core.server.store import KeyframeStore
 
     src = KeyframeStore(store)  # read only here: copied already where needed
     keyframes = src.keyframes()
@@ -296,7 +296,7 @@ def replay_uninterrupted(store: Path, config_dir: Path, update_every: int = 10) 
 
 def keyframe_variance(a: Path, b: Path) -> dict:
     """How much two runs' agents differ: largest keyframe pose / descriptor difference."""
-    from automerge_core.store import KeyframeStore
+    from automerge_core.server.store import KeyframeStore
 
     sa, sb = KeyframeStore(a), KeyframeStore(b)
     ka = {(k.segment_id, k.index): k for k in sa.keyframes()}
@@ -316,7 +316,7 @@ def read_online_outputs(out: Path, store_summary: dict) -> dict:
     """What the running server itself saved at the end (report.json, loop_closures.csv,
     trajectories/ and odometry/), in the comparable form; T_map_odom fitted from the
     optimized vs odometry keyframe poses (as the backend does). Keyframe ids: the store's."""
-    from automerge_core.backend import fit_T_map_odom
+    from automerge_core.server.backend import fit_T_map_odom
     from automerge_core.io.tum import read_tum
 
     rep = out / "report.json"
@@ -345,8 +345,8 @@ def read_online_outputs(out: Path, store_summary: dict) -> dict:
 
 def run_offline(dataset: Path, segments: list[str], config_dir: Path) -> dict:
     """`automerge merge` on the same bags, with the online agents' settings."""
-    from automerge_core.offline import MergeJob, build_outputs, load_merge_config, serve_offline
-    from automerge_core.server import MergeServer
+    from automerge_core.offline.merge import MergeJob, build_outputs, load_merge_config, serve_offline
+    from automerge_core.server.merge_server import MergeServer
 
     agent_cfg, _ = load_merge_config(config_dir / "agent.yaml")
     _, server_cfg = load_merge_config(config_dir / "server.yaml")

@@ -51,7 +51,7 @@ def main() -> int:
     from eval_sim import _keyframes
     from soak_server import rss_mb
 
-    from automerge_core.server import MergeServer, ServerConfig
+    from automerge_core.server.merge_server import MergeServer, ServerConfig
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--loops", type=int, default=10, help="loops of the dataset (default 10)")

@@ -3,7 +3,7 @@
 Server soak (default): the keyframes of a simulated dataset (agent pipeline run
 on every bag of ``automerge sim --preset PRESET --seed SEED``, cached in WORK by
 bench/eval_sim.py's helper) are fed again and again into one
-automerge_core.server.MergeServer with an on-disk store; every loop renames the
+automerge_core.server.merge_server.MergeServer with an on-disk store; every loop renames the
 segments (``L0003_seg_01#1``) and shifts the stamps, so each loop brings new
 segments that revisit the same places. ``update()`` runs every
 ``--update-every`` keyframes. Every ``--sample-s`` seconds a row: wall time,
@@ -14,7 +14,7 @@ keyframes after the warm-up (least squares over the samples past
 
 Agent soak (``--agent``): one bag read again and again (stamps shifted by the
 bag's span plus a gap, so every loop is a new segment) into one
-automerge_core.agent.AgentPipeline; its sub-map store is bounded by
+automerge_core.agent.pipeline.AgentPipeline; its sub-map store is bounded by
 ``store.max_entries`` (``--agent-store-entries``), so RSS should plateau.
 
     python bench/soak_server.py --minutes 10 --seed 0
@@ -83,7 +83,7 @@ def _plot(rows: list[dict], xkey: str, xlabel: str, title: str, out: Path, extra
 def server_soak(args: argparse.Namespace) -> int:
     from eval_sim import _keyframes
 
-    from automerge_core.server import MergeServer, ServerConfig
+    from automerge_core.server.merge_server import MergeServer, ServerConfig
 
     work = Path(args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}")
     work.mkdir(parents=True, exist_ok=True)
@@ -158,7 +158,7 @@ def server_soak(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- agent soak
 def agent_soak(args: argparse.Namespace) -> int:
-    from automerge_core.agent import AgentConfig, AgentPipeline
+    from automerge_core.agent.pipeline import AgentConfig, AgentPipeline
     from automerge_core.io.rosbag import iter_sensor_data
 
     work = Path(args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}")

@@ -1,4 +1,4 @@
-# Parameters of the automerge_agent node (mirror of automerge_core.agent.AgentConfig;
+# Parameters of the automerge_agent node (mirror of automerge_core.agent.pipeline.AgentConfig;
 # field docs in its docstrings). Load offline with
 #   automerge_core.config.load_yaml(AgentConfig, "config/agent.yaml")
 /**/automerge_agent:

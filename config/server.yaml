@@ -1,4 +1,4 @@
-# Parameters of the automerge_server node (mirror of automerge_core.server.ServerConfig;
+# Parameters of the automerge_server node (mirror of automerge_core.server.merge_server.ServerConfig;
 # field docs in the docstrings of ServerConfig, LcdConfig, RegistrationConfig,
 # ClusteringConfig, BackendConfig and StoreConfig). Load offline with
 #   automerge_core.config.load_yaml(ServerConfig, "config/server.yaml")

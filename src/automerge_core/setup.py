@@ -11,5 +11,4 @@ setup(
     ],
     install_requires=["numpy", "scipy"],
     zip_safe=False,
-    entry_points={"console_scripts": ["automerge = automerge_core.cli:main"]},
 )

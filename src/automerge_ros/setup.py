@@ -12,6 +12,7 @@ setup(
     zip_safe=False,
     entry_points={
         "console_scripts": [
+            "automerge = automerge_ros.cli:main",
             "automerge_agent = automerge_ros.agent_node:main",
             "automerge_server = automerge_ros.server_node:main",
             "automerge_player = automerge_ros.player_node:main",

@@ -106,7 +106,7 @@ def test_clean_stop_sends_the_unfinished_keyframes(tiny_dataset, ros_domain, rep
     on the way out, so the server gets every keyframe the offline pipeline makes of the bag."""
     import signal
 
-    from automerge_core.agent import run_agent_on_bag
+    from automerge_core.agent.pipeline import run_agent_on_bag
 
     gt = json.loads((tiny_dataset / "ground_truth.json").read_text())
     seg = min(gt["segments"], key=lambda s: s["length_m"])

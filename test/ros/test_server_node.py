@@ -14,7 +14,7 @@ rclpy = pytest.importorskip("rclpy")
 
 from automerge_core.geometry import make_T  # noqa: E402
 from automerge_core.types import Keyframe  # noqa: E402
-from automerge_core.auth import descriptor_tag, write_keys  # noqa: E402
+from automerge_core.link.auth import descriptor_tag, write_keys  # noqa: E402
 from automerge_msgs.msg import DescriptorAck, MergeStatus, SubmapDescriptor  # noqa: E402
 from automerge_ros import qos  # noqa: E402
 from automerge_ros.conversions import descriptor_fields, keyframe_to_msg  # noqa: E402

@@ -11,7 +11,7 @@ Publishes   <ns>/odom (nav_msgs/Odometry), /automerge/descriptors (SubmapDescrip
             (PoseStamped in the merged map frame, once corrected), <ns>/global_path
             (Path of keyframes), <ns>/automerge/diagnostics (DiagnosticArray: counters).
 
-The node is an adapter: all processing is automerge_core.agent.AgentPipeline.
+The node is an adapter: all processing is automerge_core.agent.pipeline.AgentPipeline.
 
 Nothing is lost on a lossy link: descriptors the server has not acknowledged
 ``resend_after_s`` before its latest sign of life (an ack, or a status: a server
@@ -21,7 +21,7 @@ the transient-local history when it comes back). A restarted robot never writes
 into a segment the server holds from its earlier run: the acks name those ids,
 the pipeline skips them, and a segment already sent under such an id is moved to
 a fresh one and re-sent. With ``auth_keys_file`` every descriptor carries an
-HMAC (automerge_core.auth) under this agent's key.
+HMAC (automerge_core.link.auth) under this agent's key.
 """
 
 from __future__ import annotations
@@ -44,8 +44,8 @@ from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, PointCloud2
 
-from automerge_core.agent import AgentConfig, AgentPipeline
-from automerge_core.auth import descriptor_tag, load_keys
+from automerge_core.agent.pipeline import AgentConfig, AgentPipeline
+from automerge_core.link.auth import descriptor_tag, load_keys
 from automerge_core.errors import ConfigError, InputError
 from automerge_core.types import ImuSample, Keyframe, Scan
 from automerge_msgs.msg import (

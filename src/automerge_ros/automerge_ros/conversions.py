@@ -126,7 +126,7 @@ def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str) -> SubmapDescr
 
 
 def descriptor_fields(msg: SubmapDescriptor) -> dict:
-    """The wire fields automerge_core.auth.descriptor_tag signs, read from the message."""
+    """The wire fields automerge_core.link.auth.descriptor_tag signs, read from the message."""
     p, q = msg.t_odom_keyframe.position, msg.t_odom_keyframe.orientation
     return {"agent_id": msg.agent_id, "segment_id": msg.segment_id, "index": int(msg.keyframe_index),
             "stamp_ns": stamp_to_ns(msg.header.stamp), "pose": (p.x, p.y, p.z, q.x, q.y, q.z, q.w),

@@ -13,10 +13,10 @@ Publishes   /automerge/geometry_requests (only for keyframes it must verify),
             someone subscribes: at city scale it is large).
 Service     /automerge/save_results (SaveResults): write the offline outputs.
 
-The node is an adapter around automerge_core.server.MergeServer; the store file
+The node is an adapter around automerge_core.server.merge_server.MergeServer; the store file
 makes it restartable with nothing lost. Each descriptor's agent_id must be its
 segment's agent; with ``auth.require_hmac`` its HMAC must verify with that
-agent's key (automerge_core.auth). What fails is dropped and counted by reason.
+agent's key (automerge_core.link.auth). What fails is dropped and counted by reason.
 """
 
 from __future__ import annotations
@@ -33,11 +33,11 @@ from rclpy.publisher import Publisher
 from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
-from automerge_core.auth import load_keys, verify_tag
+from automerge_core.link.auth import load_keys, verify_tag
 from automerge_core.errors import InputError
 from automerge_core.eval.report import write_outputs
-from automerge_core.offline import build_outputs, cluster_map
-from automerge_core.server import MergeServer, ServerConfig
+from automerge_core.offline.merge import build_outputs, cluster_map
+from automerge_core.server.merge_server import MergeServer, ServerConfig
 from automerge_msgs.msg import (
     AgentCorrection,
     DescriptorAck,

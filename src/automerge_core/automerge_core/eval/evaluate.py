@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from automerge_core.clustering import connected_components
+from automerge_core.server.clustering import connected_components
 from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_precision_recall, rigid_align,
                                          wrong_merges_from_poses)
 from automerge_core.eval.report import MergeOutputs

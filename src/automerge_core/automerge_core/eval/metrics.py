@@ -12,7 +12,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-from automerge_core.backend import fit_T_map_odom
+from automerge_core.server.backend import fit_T_map_odom
 from automerge_core.geometry import inv_T
 
 __all__ = ["rigid_align", "ate_rmse", "cluster_ate", "overlap_precision_recall", "wrong_merges",

@@ -1,0 +1,210 @@
+"""The offline pipeline: bags -> agent pipeline per bag -> merge server -> outputs.
+
+The same stages as the online system, called directly (no ROS in the loop):
+what a server node would request over the network, the offline job answers from
+the keyframes' sub-maps in memory.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from automerge_core.agent.pipeline import AgentConfig, run_agent_on_bag
+from automerge_core.config import from_dict, unflatten, flatten
+from automerge_core.errors import ConfigError
+from automerge_core.eval.report import MergeOutputs, write_outputs
+from automerge_core.geometry import transform_points
+from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
+from automerge_core.agent.submap import voxel_downsample
+from automerge_core.types import Keyframe
+
+__all__ = ["MergeJob", "build_outputs", "cluster_map", "load_merge_config", "serve_offline"]
+
+log = logging.getLogger(__name__)
+
+
+def load_merge_config(path: str | Path | None) -> tuple[AgentConfig, ServerConfig]:
+    """Agent and server configs from one YAML: sections `agent`/`server`, or the node names
+    `automerge_agent`/`automerge_server` of the ROS parameter files (with `ros__parameters`)."""
+    if path is None:
+        return AgentConfig(), ServerConfig()
+    import yaml
+
+    data = yaml.safe_load(Path(path).read_text()) or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping")
+    # ROS parameter files key nodes by name, "/**/" matching any namespace.
+    data = {k.removeprefix("/**/").lstrip("/"): v for k, v in data.items()}
+    unknown = set(data) - {"agent", "server", "automerge_agent", "automerge_server"}
+    if unknown:
+        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)}; expected agent and/or server")
+
+    def section(*names: str) -> dict[str, Any]:
+        for n in names:
+            if n in data:
+                d = data[n] or {}
+                d = d.get("ros__parameters", d)
+                return unflatten(flatten(d))
+        return {}
+
+    agent = section("agent", "automerge_agent")
+    server = section("server", "automerge_server")
+    # Node-level parameters (topics, store path, ...) are not part of the core configs.
+    for node_only in ("agent_id", "idle_flush_s", "warn_period_s"):
+        agent.pop(node_only, None)
+    for node_only in ("store_path", "out_dir", "update_period_s", "geometry_request_timeout_s", "map_frame_prefix"):
+        server.pop(node_only, None)
+    return from_dict(AgentConfig, agent), from_dict(ServerConfig, server)
+
+
+def serve_offline(server: MergeServer, keyframes: list[Keyframe], max_rounds: int = 10) -> MergeResult:
+    """Feed keyframes to the server and answer its geometry requests from their sub-maps."""
+    by_key = {(kf.segment_id, kf.index): kf for kf in keyframes}
+    for kf in keyframes:
+        server.add_keyframe(kf)
+    result = server.update()
+    for _ in range(max_rounds):
+        needed = server.needed_geometry()
+        if not needed:
+            break
+        for seg, idx in needed:
+            kf = by_key.get((seg, idx))
+            server.add_geometry(seg, idx, None if kf is None else kf.submap)
+        result = server.update()
+    return result
+
+
+def cluster_map(result: MergeResult, cluster: int, submap_of: Callable[[str, int], np.ndarray | None],
+                map_voxel_m: float = 1.0) -> np.ndarray:
+    """The merged point cloud of one cluster in its map frame, voxel-downsampled (M, 3) float32."""
+    parts = []
+    for s in result.clusters[cluster]:
+        for i, T in enumerate(result.poses.get(s, [])):
+            pts = submap_of(s, i)
+            if pts is not None and len(pts):
+                parts.append(transform_points(T, np.asarray(pts, dtype=np.float64)))
+    if not parts:
+        return np.zeros((0, 3), np.float32)
+    return voxel_downsample(np.concatenate(parts), map_voxel_m).astype(np.float32)
+
+
+def build_outputs(server: MergeServer, result: MergeResult,
+                  submap_of: Callable[[str, int], np.ndarray | None] | None = None,
+                  map_voxel_m: float = 1.0) -> MergeOutputs:
+    """MergeOutputs of a server state; maps from ``submap_of`` (default: the geometry the server holds)."""
+    submap_of = submap_of or server.geometry
+    segments = sorted(result.cluster_of)
+    maps = {k: cluster_map(result, k, submap_of, map_voxel_m) for k in range(len(result.clusters))}
+    maps = {k: m for k, m in maps.items() if len(m)}
+    difference = None
+    accepted = [c for c in result.closures if c.accepted]
+    if accepted:
+        pairs: dict[tuple[str, str], list[tuple[int, int]]] = {}
+        for c in accepted:
+            pairs.setdefault((c.seg_a, c.seg_b), []).append((c.idx_a, c.idx_b))
+        (a, b), matches = max(pairs.items(), key=lambda kv: len(kv[1]))
+        da, db = server.descriptors(a), server.descriptors(b)
+        difference = (a, b, 1.0 - da @ db.T, np.array(matches))
+    return MergeOutputs(
+        segments=segments,
+        clusters=[list(c) for c in result.clusters],
+        trajectories={s: (result.stamps_ns[s], result.poses[s]) for s in segments},
+        odometry={s: server.keyframe_poses(s) for s in segments},
+        closures=[c.to_dict() for c in result.closures],
+        weights=dict(result.weights),
+        maps=maps,
+        difference=difference,
+        extra={"server_stats": dict(result.stats),
+               "overlaps": [{"a": o.seg_a, "b": o.seg_b, "direction": o.direction, "length_m": round(o.length_m, 1),
+                             "matches": o.num_matches, "accepted": o.accepted, "status": o.status,
+                             "reason": o.reason} for o in result.overlaps]},
+    )
+
+
+def _agent_job(bag: str, config: AgentConfig, points_topic: str | None, imu_topic: str | None,
+               progress: bool) -> tuple[list[Keyframe], dict[str, Any]]:
+    from automerge_core.agent.pipeline import AgentPipeline
+
+    pipe = AgentPipeline(config, Path(bag).name)
+    t0 = time.perf_counter()
+    keyframes = run_agent_on_bag(bag, points_topic=points_topic, imu_topic=imu_topic, pipeline=pipe,
+                                 progress=progress)
+    return keyframes, {"stats": dict(pipe.stats), "timings_s": dict(pipe.timings_s),
+                       "wall_s": time.perf_counter() - t0}
+
+
+class MergeJob:
+    """`automerge merge` as a function: bags in, MergeOutputs out."""
+
+    def __init__(self, agent_config: AgentConfig | None = None, server_config: ServerConfig | None = None, *,
+                 points_topic: str | None = None, imu_topic: str | None = None, jobs: int = 1) -> None:
+        self.agent_config = agent_config or AgentConfig()
+        self.server_config = server_config or ServerConfig()
+        self.points_topic, self.imu_topic, self.jobs = points_topic, imu_topic, max(1, int(jobs))
+        self._gt_in_map: dict[str, np.ndarray] | None = None
+
+    def run_agents(self, bags: list[Path]) -> tuple[list[Keyframe], dict[str, Any]]:
+        from tqdm import tqdm
+
+        keyframes: list[Keyframe] = []
+        per_bag: dict[str, Any] = {}
+        bags = [Path(b) for b in bags]
+        if self.jobs == 1 or len(bags) == 1:
+            for bag in tqdm(bags, desc="agents", unit="bag", disable=len(bags) == 1):
+                kfs, info = _agent_job(str(bag), self.agent_config, self.points_topic, self.imu_topic, True)
+                keyframes += kfs
+                per_bag[bag.name] = info
+        else:
+            import multiprocessing as mp
+
+            # spawn: torch and open3d do not survive fork reliably.
+            with ProcessPoolExecutor(self.jobs, mp_context=mp.get_context("spawn")) as pool:
+                futures = {bag.name: pool.submit(_agent_job, str(bag), self.agent_config, self.points_topic,
+                                                 self.imu_topic, False) for bag in bags}
+                for name, fut in tqdm(futures.items(), desc="agents", unit="bag"):
+                    kfs, info = fut.result()
+                    keyframes += kfs
+                    per_bag[name] = info
+        return keyframes, per_bag
+
+    def run(self, bags: list[Path], ground_truth: Path | None = None) -> MergeOutputs:
+        t0 = time.perf_counter()
+        keyframes, per_bag = self.run_agents(bags)
+        t_agents = time.perf_counter() - t0
+        log.info("agents: %d keyframes from %d bags in %.1f s", len(keyframes), len(bags), t_agents)
+        t1 = time.perf_counter()
+        server = MergeServer(self.server_config)
+        result = serve_offline(server, keyframes)
+        t_server = time.perf_counter() - t1
+        by_key = {(kf.segment_id, kf.index): kf.submap for kf in keyframes}
+        outputs = build_outputs(server, result, lambda s, i: by_key.get((s, i)))
+        server.close()
+        outputs.timings_s = {"agents": t_agents, "server": t_server, "total": time.perf_counter() - t0}
+        outputs.extra["agents"] = {name: {"keyframes": info["stats"].get("keyframes", 0),
+                                          "scans": info["stats"].get("scans", 0),
+                                          "timings_s": {k: round(v, 2) for k, v in info["timings_s"].items()}}
+                                   for name, info in per_bag.items()}
+        if ground_truth is not None:
+            from automerge_core.eval.evaluate import evaluate_outputs
+            from automerge_core.sim import load_ground_truth
+
+            gt_root = Path(ground_truth).parent if Path(ground_truth).is_file() else Path(ground_truth)
+            evaluation = evaluate_outputs(outputs, load_ground_truth(gt_root))
+            self._gt_in_map = evaluation.pop("_gt_in_map", None)
+            outputs.extra["evaluation"] = evaluation
+        return outputs
+
+    def write(self, outputs: MergeOutputs, out_dir: Path, plots: bool = True) -> Path:
+        out = write_outputs(outputs, out_dir, plots=plots)
+        if plots and self._gt_in_map:
+            from automerge_core.eval.plots import plot_trajectories
+
+            plot_trajectories(outputs, Path(out_dir) / "plots" / "merged_vs_ground_truth.png", self._gt_in_map)
+        return out

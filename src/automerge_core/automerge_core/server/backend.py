@@ -1,0 +1,383 @@
+"""GTSAM pose graph of one cluster of segments (paper Section VI-C).
+
+Variables: every keyframe pose of every segment of the cluster, in the map
+frame (= the odometry frame of the cluster's anchor segment, its smallest
+segment id).  Factors: Pose3 between-factors of consecutive keyframes of each
+segment (odometry), the accepted inter-segment closures with a robust noise
+model (Cauchy or Huber), and one prior fixing the anchor's first keyframe at
+its odometry pose.
+
+Incremental: a cluster's iSAM2 is kept between calls; when only keyframes and
+closures were added (same segments), only the new factors are given to
+iSAM2. When membership changes (a merge, or a merge undone), the cluster is
+rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
+cluster's spanning tree of overlaps), iterated ``rebuild_iterations`` times
+(Gauss-Newton steps with relinearization, QR factorization).
+
+Fixed segments (map as a prior): segments whose poses the caller has frozen
+are constants, not variables. A closure to one of them becomes a robust prior
+on the other keyframe, a closure between two of them is only evaluated, and
+they fix the gauge instead of the anchor prior. A street's hundredth pass is
+then optimized against the earlier ones instead of jointly with all of them:
+the elimination's separators, and the memory of the Bayes tree, no longer
+grow with the square of the passes.
+
+Rigid groups: segments frozen in another map frame (that of a cluster which has
+since merged into this one, or of a former anchor) keep their shape; one Pose3
+per group, T_map_group, places them all. A closure from a group's keyframe to a
+free one is a between-factor on (T_map_group, free keyframe); one between a group
+and a fixed segment or another group constrains T_map_group alone, its noise
+carried into the group's tangent space by the adjoint so that the error is the
+same one a free keyframe would have. Two large clusters merging thus add one
+variable each, not every frozen keyframe back into the elimination.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from automerge_core.server.clustering import connected_components
+from automerge_core.errors import ConfigError
+from automerge_core.geometry import inv_T, make_T
+
+__all__ = ["BackendConfig", "ClosureFactor", "ClusterSolution", "PoseGraphBackend",
+           "closure_residual_m", "fit_T_map_odom"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class BackendConfig:
+    """Pose graph optimization.
+
+    odom_sigma_m, odom_sigma_rad: std-dev of a between-factor of consecutive
+        keyframes (translation per axis [m], rotation per axis [rad]).
+    closure_sigma_m, closure_sigma_rad: std-dev of an inter-segment closure.
+    robust_kernel: "cauchy" or "huber" (on closures).
+    robust_k: the kernel's parameter (in whitened units).
+    prior_sigma: std-dev of the anchor prior (translation m / rotation rad).
+    rebuild_iterations: iSAM2 iterations (relinearize + solve) when a cluster is
+        rebuilt from its warm start.
+    relinearize_threshold: iSAM2 relinearization threshold.
+    isam_extra_updates: extra iSAM2 iterations after each incremental update
+        (a closed loop needs a few relinearizations to converge).
+    """
+
+    odom_sigma_m: float = 0.1
+    odom_sigma_rad: float = 0.005
+    closure_sigma_m: float = 0.3
+    closure_sigma_rad: float = 0.02
+    robust_kernel: str = "cauchy"
+    robust_k: float = 1.0
+    prior_sigma: float = 1e-4
+    rebuild_iterations: int = 8
+    relinearize_threshold: float = 0.01
+    isam_extra_updates: int = 5
+
+    def validate(self) -> None:
+        if self.robust_kernel not in ("cauchy", "huber"):
+            raise ConfigError("backend.robust_kernel must be 'cauchy' or 'huber'")
+        if min(self.odom_sigma_m, self.odom_sigma_rad, self.closure_sigma_m,
+               self.closure_sigma_rad, self.prior_sigma) <= 0:
+            raise ConfigError("backend sigmas must be positive")
+
+
+@dataclass
+class ClosureFactor:
+    """Measured T_kfA_kfB between keyframe idx_a of seg_a and idx_b of seg_b."""
+
+    seg_a: str
+    idx_a: int
+    seg_b: str
+    idx_b: int
+    T_a_b: np.ndarray
+
+    def key(self) -> tuple[str, int, str, int]:
+        return (self.seg_a, self.idx_a, self.seg_b, self.idx_b)
+
+
+@dataclass
+class ClusterSolution:
+    """T_map_odom per free segment, optimized keyframe poses (n, 4, 4) per segment
+    (T_map_keyframe, fixed and grouped ones included), each closure's translation
+    residual [m], and T_map_group per rigid group."""
+
+    T_map_odom: dict[str, np.ndarray]
+    poses: dict[str, np.ndarray]
+    residuals_m: dict[tuple[str, int, str, int], float] = field(default_factory=dict)
+    T_map_group: dict[str, np.ndarray] = field(default_factory=dict)
+
+
+def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor) -> float:
+    """Translation [m] by which the poses (T_map_keyframe per segment) miss a closure."""
+    pred = inv_T(poses[c.seg_a][c.idx_a]) @ poses[c.seg_b][c.idx_b]
+    return float(np.linalg.norm((inv_T(c.T_a_b) @ pred)[:3, 3]))
+
+
+def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
+    """Rigid T_map_odom best mapping the segment's odometry poses onto the optimized ones.
+
+    Rotation: chordal mean of the per-keyframe corrections (well defined even on a
+    straight road); translation: least squares given that rotation.
+    """
+    Rm = T_map_kf[:, :3, :3] @ np.swapaxes(T_odom_kf[:, :3, :3], 1, 2)
+    U, _, Vt = np.linalg.svd(Rm.sum(0))
+    R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    t = (T_map_kf[:, :3, 3] - T_odom_kf[:, :3, 3] @ R.T).mean(0)
+    return make_T(R, t)
+
+
+def _ungauged(anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
+              fixed: dict[str, np.ndarray], group_of: dict[str, str]) -> list[str]:
+    """The first variable (a free segment, else a rigid group) of each connected set of
+    variables that no closure ties to a fixed segment, nor, without fixed ones, holds
+    the anchor (such a set would float)."""
+    def node(seg: str) -> str:
+        return "\0" + group_of[seg] if seg in group_of else seg  # "\0": a group, sorted last
+
+    links, tied = {}, set()
+    for c in closures:
+        if c.seg_a in fixed or c.seg_b in fixed:
+            tied.update(node(s) for s in (c.seg_a, c.seg_b) if s not in fixed)
+        else:
+            links[(node(c.seg_a), node(c.seg_b))] = 1.0
+    if not fixed:
+        tied.add(anchor)
+    nodes = sorted(set(odom) | {node(s) for s in group_of})
+    return [g[0] for g in connected_components(nodes, links) if not tied & set(g)]
+
+
+class _State:
+    def __init__(self) -> None:
+        self.slots: dict[str, int] = {}
+        self.n: dict[str, int] = {}
+        self.closures: set[tuple[str, int, str, int]] = set()
+        self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
+        self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
+        self.group_slots: dict[str, int] = {}
+        self.isam = None
+        self.estimate = None
+
+
+class PoseGraphBackend:
+    """One iSAM2 per cluster (keyed by the cluster's anchor segment)."""
+
+    def __init__(self, config: BackendConfig | None = None):
+        self.config = config or BackendConfig()
+        self._states: dict[str, _State] = {}
+
+    # -- noise models ---------------------------------------------------------------------
+    def _noises(self):
+        import gtsam
+
+        c = self.config
+        odom = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.odom_sigma_rad] * 3 + [c.odom_sigma_m] * 3))
+        base = gtsam.noiseModel.Diagonal.Sigmas(
+            np.array([c.closure_sigma_rad] * 3 + [c.closure_sigma_m] * 3))
+        est = (gtsam.noiseModel.mEstimator.Cauchy if c.robust_kernel == "cauchy"
+               else gtsam.noiseModel.mEstimator.Huber).Create(c.robust_k)
+        closure = gtsam.noiseModel.Robust.Create(est, base)
+        prior = gtsam.noiseModel.Isotropic.Sigma(6, c.prior_sigma)
+        return odom, closure, prior, est
+
+    @staticmethod
+    def _key(slot: int, index: int) -> int:
+        return (slot << 32) | index
+
+    def drop(self, anchor: str) -> None:
+        """Forget a cluster's incremental state."""
+        self._states.pop(anchor, None)
+
+    def keep_only(self, anchors: set[str]) -> None:
+        for a in list(self._states):
+            if a not in anchors:
+                del self._states[a]
+
+    def solve(self, anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
+              init_T_map_odom: dict[str, np.ndarray],
+              fixed: dict[str, np.ndarray] | None = None,
+              groups: dict[str, dict[str, np.ndarray]] | None = None,
+              init_T_map_group: dict[str, np.ndarray] | None = None) -> ClusterSolution:
+        """Optimize the cluster whose segments are ``odom``'s keys (plus ``fixed``'s and
+        ``groups``').
+
+        odom: segment -> (n, 4, 4) T_odom_keyframe (a growing prefix across calls);
+        init_T_map_odom: warm start per segment (the anchor's is ignored: identity).
+        fixed: segment -> (n, 4, 4) T_map_keyframe held constant (frozen segments;
+        their odometry is not needed). Every free segment must reach a fixed one
+        through the closures when ``fixed`` is not empty (they carry the gauge).
+        groups: rigid group -> segment -> (n, 4, 4) T_group_keyframe (segments frozen
+        in another frame), placed by one T_map_group each, warm-started at
+        ``init_T_map_group`` (identity where missing). Without fixed segments the
+        anchor's first keyframe carries the gauge, so the anchor must then be free.
+        While the cluster stays incremental, a closure already in the graph (same
+        keyframe pair) keeps its first measurement; a rebuild uses the current ones.
+        """
+        import gtsam
+
+        fixed, groups, init_T_map_group = fixed or {}, groups or {}, init_T_map_group or {}
+        group_of = {seg: g for g, members in groups.items() for seg in members}
+        if not fixed and groups and anchor not in odom:
+            raise ValueError(f"cluster {anchor}: without fixed segments the anchor must be free")
+        st = self._states.get(anchor)
+        # closures within the constants (fixed, or one rigid group) constrain nothing: evaluated only
+        graph_closures = [c for c in closures if not (
+            (c.seg_a in fixed and c.seg_b in fixed)
+            or (c.seg_a in group_of and group_of[c.seg_a] == group_of.get(c.seg_b)))]
+        keys = {c.key() for c in graph_closures}
+        fixed_n = {s: len(P) for s, P in fixed.items()}
+        groups_n = {g: {s: len(P) for s, P in m.items()} for g, m in groups.items()}
+        incremental = (
+            st is not None and set(st.slots) == set(odom) and st.fixed == fixed_n
+            and st.groups == groups_n
+            and all(len(odom[s]) >= st.n[s] for s in odom) and st.closures <= keys
+        )
+        odom_noise, closure_noise, prior_noise, robust = self._noises()
+        closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
+
+        def carried_noise(T_lever: np.ndarray):
+            """The closure noise of a keyframe at T_lever in a variable's frame: the error
+            whitened as at the keyframe (Log(X^-1 E X) = Ad_{X^-1} Log(E))."""
+            R = np.diag(1.0 / closure_sigmas) @ gtsam.Pose3(T_lever).inverse().AdjointMap()
+            return gtsam.noiseModel.Robust.Create(robust, gtsam.noiseModel.Gaussian.SqrtInformation(R))
+
+        def add_closure(graph, st: _State, c: ClosureFactor) -> None:
+            a, b = c.seg_a, c.seg_b
+            ga, gb = group_of.get(a), group_of.get(b)
+            if ga is not None or gb is not None:
+                if b not in fixed and gb is None:  # group - free: T_map_b = G P_a T_a_b
+                    graph.add(gtsam.BetweenFactorPose3(
+                        self._group_key(st, ga), self._key(st.slots[b], c.idx_b),
+                        gtsam.Pose3(groups[ga][a][c.idx_a] @ c.T_a_b), closure_noise))
+                elif a not in fixed and ga is None:  # free - group: T_map_a = G P_b T_a_b^-1
+                    graph.add(gtsam.BetweenFactorPose3(
+                        self._group_key(st, gb), self._key(st.slots[a], c.idx_a),
+                        gtsam.Pose3(groups[gb][b][c.idx_b] @ inv_T(c.T_a_b)), closure_noise))
+                elif gb is None:  # group - fixed: F_b = G P_a T_a_b
+                    Q = groups[ga][a][c.idx_a] @ c.T_a_b
+                    graph.add(gtsam.PriorFactorPose3(self._group_key(st, ga),
+                                                     gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(Q)), carried_noise(Q)))
+                else:  # fixed or group - group: G_b P_b = G_a P_a T_a_b (G_a = I when fixed)
+                    Pb = groups[gb][b][c.idx_b]
+                    Pa = fixed[a][c.idx_a] if ga is None else groups[ga][a][c.idx_a]
+                    M = gtsam.Pose3(Pa @ c.T_a_b @ inv_T(Pb))
+                    if ga is None:
+                        graph.add(gtsam.PriorFactorPose3(self._group_key(st, gb), M, carried_noise(Pb)))
+                    else:
+                        graph.add(gtsam.BetweenFactorPose3(self._group_key(st, ga), self._group_key(st, gb),
+                                                           M, carried_noise(Pb)))
+            elif a in fixed:  # T_map_b = T_map_a(fixed) T_a_b
+                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[b], c.idx_b),
+                                                 gtsam.Pose3(fixed[a][c.idx_a] @ c.T_a_b), closure_noise))
+            elif b in fixed:  # T_map_a = T_map_b(fixed) T_a_b^-1
+                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[a], c.idx_a),
+                                                 gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(c.T_a_b)),
+                                                 closure_noise))
+            else:
+                graph.add(gtsam.BetweenFactorPose3(self._key(st.slots[a], c.idx_a),
+                                                   self._key(st.slots[b], c.idx_b),
+                                                   gtsam.Pose3(c.T_a_b), closure_noise))
+
+        if incremental:
+            graph = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            for s, T in odom.items():
+                slot, n0 = st.slots[s], st.n[s]
+                if len(T) == n0:
+                    continue
+                prev = st.estimate.atPose3(self._key(slot, n0 - 1)).matrix()
+                for i in range(n0, len(T)):
+                    rel = inv_T(T[i - 1]) @ T[i]
+                    graph.add(gtsam.BetweenFactorPose3(self._key(slot, i - 1), self._key(slot, i),
+                                                       gtsam.Pose3(rel), odom_noise))
+                    prev = prev @ rel
+                    values.insert(self._key(slot, i), gtsam.Pose3(prev))
+                st.n[s] = len(T)
+            for c in graph_closures:
+                if c.key() in st.closures:
+                    continue
+                add_closure(graph, st, c)
+                st.closures.add(c.key())
+            if graph.size() > 0:
+                st.isam.update(graph, values)
+                for _ in range(self.config.isam_extra_updates):
+                    st.isam.update()  # further relinearization steps after a loop closes
+                st.estimate = st.isam.calculateEstimate()
+        else:
+            st = _State()
+            st.slots = {s: k for k, s in enumerate(sorted(odom))}
+            st.fixed = fixed_n
+            st.groups = groups_n
+            st.group_slots = {g: len(odom) + k for k, g in enumerate(sorted(groups))}
+            graph = gtsam.NonlinearFactorGraph()
+            values = gtsam.Values()
+            for s in sorted(odom):
+                T = odom[s]
+                slot = st.slots[s]
+                Tmo = np.eye(4) if s == anchor else init_T_map_odom.get(s, np.eye(4))
+                init = Tmo @ T
+                for i in range(len(T)):
+                    values.insert(self._key(slot, i), gtsam.Pose3(init[i]))
+                    if i > 0:
+                        graph.add(gtsam.BetweenFactorPose3(
+                            self._key(slot, i - 1), self._key(slot, i),
+                            gtsam.Pose3(inv_T(T[i - 1]) @ T[i]), odom_noise))
+                st.n[s] = len(T)
+                if s == anchor and not fixed:
+                    graph.add(gtsam.PriorFactorPose3(self._key(slot, 0), gtsam.Pose3(T[0]), prior_noise))
+            for g in sorted(groups):
+                values.insert(self._group_key(st, g), gtsam.Pose3(init_T_map_group.get(g, np.eye(4))))
+            for c in sorted(graph_closures, key=lambda c: c.key()):
+                add_closure(graph, st, c)
+                st.closures.add(c.key())
+            for v in _ungauged(anchor, odom, graph_closures, fixed, group_of):  # (only a caller's slip)
+                log.warning("cluster %s: %s reaches no fixed segment; held at its warm start", anchor,
+                            v.lstrip("\0"))
+                key = self._group_key(st, v[1:]) if v.startswith("\0") else self._key(st.slots[v], 0)
+                graph.add(gtsam.PriorFactorPose3(key, values.atPose3(key), prior_noise))
+            ip = gtsam.ISAM2Params()
+            ip.setRelinearizeThreshold(self.config.relinearize_threshold)
+            ip.relinearizeSkip = 1
+            # QR: long chains (city-scale segments) make the normal equations too
+            # ill-conditioned for Cholesky (GTSAM's IndeterminateSystemException)
+            ip.setFactorization("QR")
+            st.isam = gtsam.ISAM2(ip)
+            st.isam.update(graph, values)
+            for _ in range(self.config.rebuild_iterations - 1):
+                if st.isam.update().getVariablesRelinearized() == 0:
+                    break  # converged: the next incremental update starts from a settled tree
+            st.estimate = st.isam.calculateEstimate()
+            self._states[anchor] = st
+        return self._solution(st, odom, closures, fixed, groups)
+
+    def _group_key(self, st: _State, group: str) -> int:
+        return self._key(st.group_slots[group], 0)
+
+    def _solution(self, st: _State, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
+                  fixed: dict[str, np.ndarray], groups: dict[str, dict[str, np.ndarray]]) -> ClusterSolution:
+        import gtsam
+
+        keys = np.array(list(st.estimate.keys()), dtype=np.int64)
+        flat = gtsam.utilities.extractPose3(st.estimate)  # rows in key order: R (row-major), t
+        allT = np.zeros((len(keys), 4, 4))
+        allT[:, :3, :3] = flat[:, :9].reshape(-1, 3, 3)
+        allT[:, :3, 3] = flat[:, 9:]
+        allT[:, 3, 3] = 1.0
+        order = np.argsort(keys)
+        keys, allT = keys[order], allT[order]
+        poses: dict[str, np.ndarray] = {}
+        T_map_odom: dict[str, np.ndarray] = {}
+        for s, T in odom.items():
+            want = (np.int64(st.slots[s]) << 32) | np.arange(len(T), dtype=np.int64)
+            X = allT[np.searchsorted(keys, want)]
+            poses[s] = X
+            T_map_odom[s] = fit_T_map_odom(T, X)
+        poses.update(fixed)  # (their T_map_odom is the caller's, fitted when it froze them)
+        T_map_group = {g: allT[np.searchsorted(keys, self._group_key(st, g))] for g in groups}
+        for g, members in groups.items():
+            poses.update((s, T_map_group[g] @ P) for s, P in members.items())
+        res = {c.key(): closure_residual_m(poses, c) for c in closures}
+        return ClusterSolution(T_map_odom, poses, res, T_map_group)

@@ -1,0 +1,181 @@
+"""GTSAM pose graph per cluster: odometry, robust closures, anchor, incremental iSAM2."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from automerge_core.server.backend import BackendConfig, ClosureFactor, PoseGraphBackend, fit_T_map_odom
+from automerge_core.eval.metrics import ate_rmse
+from automerge_core.eval.synthetic import follow_path, make_segment, random_walk
+from automerge_core.geometry import inv_T, make_T, rot_z
+
+from automerge_core.testing.server_synth import world
+
+
+def _two_segments(drift: float):
+    rng = np.random.default_rng(5)
+    pA = random_walk(rng, 80, start_xy=(0, 0), heading_rad=0.2)
+    pB = follow_path(pA, 0, 80, lateral_m=1.0, phase_m=0.0)
+    A = make_segment(world(), "A", pA, rng, with_submaps=False, yaw_drift_rad=drift)
+    B = make_segment(world(), "B", pB, rng, with_submaps=False, yaw_drift_rad=-drift)
+    return A, B
+
+
+def _closures(A, B, every=5):
+    out = []
+    n = min(len(A.keyframes), len(B.keyframes))
+    for i in range(0, n, every):
+        T = inv_T(A.T_world_kf[i]) @ B.T_world_kf[i]  # true relative pose of the matched keyframes
+        out.append(ClosureFactor("A", i, "B", i, T))
+    return out
+
+
+def _warm_start(A, B):
+    """A rough T_map_odom of B (as the overlaps' spanning tree gives): 2 m and 3 deg off."""
+    return make_T(rot_z(0.05), [2.0, -1.0, 0.0]) @ inv_T(A.T_world_odom) @ B.T_world_odom
+
+
+def _odom(seg, n=None):
+    return np.array([k.T_odom_keyframe for k in seg.keyframes[:n]])
+
+
+def test_closures_remove_drift_and_place_the_other_segment():
+    A, B = _two_segments(drift=0.0005)  # 0.1 deg per 10 m: a few times KISS-ICP's drift
+    odom = {"A": _odom(A), "B": _odom(B)}
+    gt = {s.name: inv_T(A.T_world_odom)[None] @ s.T_world_kf for s in (A, B)}
+    sol = PoseGraphBackend().solve("A", odom, _closures(A, B), {"B": _warm_start(A, B)})
+    np.testing.assert_allclose(sol.poses["A"][0], odom["A"][0], atol=1e-6)  # the anchor stays put
+    # B is placed on A: the relative pose of matched keyframes is the true one
+    n = len(odom["B"])
+    rel = inv_T(sol.poses["A"][:n]) @ sol.poses["B"]
+    rel_true = inv_T(A.T_world_kf[:n]) @ B.T_world_kf
+    before = inv_T(odom["A"][:n]) @ odom["B"]
+    err = np.linalg.norm(rel[:, :3, 3] - rel_true[:, :3, 3], axis=1)
+    err_before = np.linalg.norm(before[:, :3, 3] - rel_true[:, :3, 3], axis=1)
+    assert err.max() < 1.0 and np.median(err) < 0.2 and err_before.max() > 5.0
+    # and B's own drift is reduced: its optimized shape is closer to the truth
+    assert ate_rmse(sol.poses["B"], gt["B"], align=True) < 0.5 * ate_rmse(odom["B"], gt["B"], align=True)
+    assert max(sol.residuals_m.values()) < 0.5
+
+
+def test_a_wrong_closure_is_down_weighted_by_the_robust_kernel():
+    A, B = _two_segments(drift=0.0)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    # claims that A's keyframe 40 is where B's keyframe 10 is (150 m off)
+    bad = ClosureFactor("A", 40, "B", 10, inv_T(A.T_world_kf[10]) @ B.T_world_kf[10])
+    init = {"B": _warm_start(A, B)}
+    sol = PoseGraphBackend(BackendConfig(robust_kernel="cauchy")).solve("A", odom, closures + [bad], init)
+    gt_b = inv_T(A.T_world_odom)[None] @ B.T_world_kf
+    assert ate_rmse(sol.poses["B"], gt_b) < 1.0
+    assert sol.residuals_m[bad.key()] > 50.0
+    good = [sol.residuals_m[c.key()] for c in closures]
+    assert np.median(good) < 0.5
+
+
+def test_incremental_updates_match_a_batch_solve():
+    A, B = _two_segments(drift=0.001)
+    full = {"A": _odom(A), "B": _odom(B)}
+    init = {"B": _warm_start(A, B)}
+    inc = PoseGraphBackend()
+    inc.solve("A", {"A": _odom(A, 60), "B": _odom(B, 50)},
+              [c for c in _closures(A, B) if c.idx_a < 50], init)
+    state = inc._states["A"]
+    sol_inc = inc.solve("A", full, _closures(A, B), init)
+    assert inc._states["A"] is state  # same iSAM2, fed only the new factors
+    sol_batch = PoseGraphBackend().solve("A", full, _closures(A, B), init)
+    for s in ("A", "B"):
+        d = np.linalg.norm(sol_inc.poses[s][:, :3, 3] - sol_batch.poses[s][:, :3, 3], axis=1)
+        assert d.max() < 0.02
+
+
+def test_fit_T_map_odom_recovers_a_rigid_offset_on_a_straight_line():
+    T_odom = np.array([make_T(None, [5.0 * i, 0, 0]) for i in range(10)])
+    T = make_T(rot_z(0.4), [3.0, -7.0, 1.0])
+    np.testing.assert_allclose(fit_T_map_odom(T_odom, T[None] @ T_odom), T, atol=1e-9)
+
+
+def test_a_segment_solved_against_a_fixed_one_lands_where_the_joint_solve_puts_it():
+    """Map as a prior: A frozen at its jointly optimized poses, B alone against it."""
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    init = {"B": _warm_start(A, B)}
+    joint = PoseGraphBackend().solve("A", odom, closures, init)
+    be = PoseGraphBackend()
+    half = [c for c in closures if c.idx_b < 40]
+    be.solve("A", {"B": _odom(B, 40)}, half, init, fixed={"A": joint.poses["A"]})
+    state = be._states["A"]
+    sol = be.solve("A", {"B": odom["B"]}, closures, init, fixed={"A": joint.poses["A"]})
+    assert be._states["A"] is state  # incremental with the same fixed segments
+    assert set(sol.T_map_odom) == {"B"}
+    np.testing.assert_array_equal(sol.poses["A"], joint.poses["A"])
+    d = np.linalg.norm(sol.poses["B"][:, :3, 3] - joint.poses["B"][:, :3, 3], axis=1)
+    assert d.max() < 0.05
+    # a closure between two fixed segments is only evaluated
+    both = PoseGraphBackend().solve("A", {}, closures, init, fixed=joint.poses)
+    assert both.residuals_m.keys() == {c.key() for c in closures}
+    assert max(both.residuals_m.values()) < 0.5
+
+
+def test_a_free_segment_that_reaches_no_fixed_one_is_held_not_left_floating():
+    A, B = _two_segments(drift=0.0)
+    sol = PoseGraphBackend().solve("A", {"B": _odom(B)}, [], {"B": _warm_start(A, B)},
+                                   fixed={"A": _odom(A)})
+    np.testing.assert_allclose(sol.poses["B"], _warm_start(A, B)[None] @ _odom(B), atol=1e-6)
+
+
+def test_a_rigid_group_frozen_in_another_frame_is_placed_by_one_pose():
+    """B frozen in another cluster's frame (30 m and 40 deg away), A fixed: one T_map_group
+    puts B where the joint solve has it, its shape untouched, a wrong closure down-weighted."""
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    joint = PoseGraphBackend().solve("A", odom, closures, {"B": _warm_start(A, B)})
+    X = make_T(rot_z(0.7), [30.0, -12.0, 0.0])  # T_frame_map: B's poses in the other frame
+    P = X[None] @ joint.poses["B"]
+    bad = ClosureFactor("A", 40, "B", 10, inv_T(A.T_world_kf[10]) @ B.T_world_kf[10])  # 150 m off
+    G0 = make_T(rot_z(0.05), [2.0, -1.0, 0.0]) @ inv_T(X)  # the spanning tree's rough guess
+    sol = PoseGraphBackend().solve("A", {}, closures + [bad], {}, fixed={"A": joint.poses["A"]},
+                                   groups={"g": {"B": P}}, init_T_map_group={"g": G0})
+    np.testing.assert_allclose(sol.T_map_group["g"], inv_T(X), atol=0.02)
+    assert np.abs(sol.poses["B"][:, :3, 3] - joint.poses["B"][:, :3, 3]).max() < 0.1
+    np.testing.assert_allclose(inv_T(sol.poses["B"][0])[None] @ sol.poses["B"], inv_T(P[0])[None] @ P,
+                               atol=1e-9)  # rigid
+    assert sol.residuals_m[bad.key()] > 50.0 and set(sol.T_map_odom) == set()
+
+
+def test_a_free_anchor_places_a_rigid_group_and_a_group_without_closures_is_held():
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    joint = PoseGraphBackend().solve("A", odom, closures, {"B": _warm_start(A, B)})
+    X = make_T(rot_z(-1.2), [-50.0, 8.0, 0.0])
+    groups = {"g": {"A": X[None] @ joint.poses["A"]}}
+    sol = PoseGraphBackend().solve("B", {"B": odom["B"]}, closures, {}, groups=groups)  # G from identity
+    np.testing.assert_allclose(sol.poses["B"][0], odom["B"][0], atol=1e-6)  # the anchor's prior
+    rel = inv_T(sol.poses["A"][:60]) @ sol.poses["B"][:60]
+    rel_joint = inv_T(joint.poses["A"][:60]) @ joint.poses["B"][:60]
+    assert np.abs(rel[:, :3, 3] - rel_joint[:, :3, 3]).max() < 0.1
+    G0 = make_T(rot_z(0.3), [5.0, 0.0, 0.0])
+    held = PoseGraphBackend().solve("B", {"B": odom["B"]}, [], {}, groups=groups, init_T_map_group={"g": G0})
+    np.testing.assert_allclose(held.T_map_group["g"], G0, atol=1e-6)
+
+
+def test_a_rigid_group_reached_only_through_another_group_is_placed():
+    """B split in two groups in two other frames; only B1 has closures to the fixed A, B2
+    one closure to B1 (a group-group factor)."""
+    A, B = _two_segments(drift=0.001)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    closures = _closures(A, B)
+    joint = PoseGraphBackend().solve("A", odom, closures, {"B": _warm_start(A, B)})
+    PB = joint.poses["B"]
+    X, Y = make_T(rot_z(0.7), [30.0, -12.0, 0.0]), make_T(rot_z(-2.0), [-5.0, 60.0, 1.0])
+    groups = {"g": {"B1": X[None] @ PB[:40]}, "h": {"B2": Y[None] @ PB[40:]}}
+    mine = [ClosureFactor("A", c.idx_a, "B1", c.idx_b, c.T_a_b) for c in closures if c.idx_b < 40]
+    mine.append(ClosureFactor("B1", 39, "B2", 0, inv_T(PB[39]) @ PB[40]))
+    init = {"g": make_T(rot_z(0.05), [2.0, -1.0, 0.0]) @ inv_T(X), "h": make_T(rot_z(-0.05), [0, 3.0, 0]) @ inv_T(Y)}
+    sol = PoseGraphBackend().solve("A", {}, mine, {}, fixed={"A": joint.poses["A"]}, groups=groups,
+                                   init_T_map_group=init)
+    np.testing.assert_allclose(sol.T_map_group["h"], inv_T(Y), atol=0.02)
+    assert np.abs(sol.poses["B2"][:, :3, 3] - PB[40:, :3, 3]).max() < 0.1

@@ -1,0 +1,65 @@
+"""The scenario launcher: prefixes, task/service roles, failures, clean stop."""
+
+from __future__ import annotations
+
+import io
+import time
+
+import pytest
+
+from automerge_core.errors import ConfigError
+from automerge_ros.launch.launcher import Launcher, LaunchError, ProcessSpec, Scenario, load_scenario
+
+
+def _sh(name: str, script: str, role: str, **kw) -> ProcessSpec:
+    return ProcessSpec(name=name, command="bash", args=["-c", script], role=role, ros=False, **kw)
+
+
+def test_tasks_finish_then_services_stop() -> None:
+    out = io.StringIO()
+    scenario = Scenario(processes=[
+        _sh("worker", "sleep 1; echo one; echo two", "task"),  # lets the trap be set
+        _sh("daemon", "trap 'echo bye; exit 0' INT; while true; do sleep 0.1; done", "service"),
+    ])
+    t0 = time.monotonic()
+    codes = Launcher(scenario, out=out).run()
+    assert time.monotonic() - t0 < 20
+    assert codes["worker"] == 0
+    lines = out.getvalue().splitlines()
+    assert "[worker] one" in lines and "[worker] two" in lines
+    assert "[daemon] bye" in lines  # got SIGINT and shut down by itself
+
+
+def test_a_failing_task_fails_the_scenario() -> None:
+    scenario = Scenario(processes=[_sh("bad", "exit 3", "task"), _sh("svc", "sleep 30", "service")])
+    with pytest.raises(LaunchError, match="'bad'.*code 3"):
+        Launcher(scenario, out=io.StringIO()).run()
+
+
+def test_a_dying_service_fails_the_scenario() -> None:
+    scenario = Scenario(processes=[_sh("t", "sleep 30", "task"), _sh("svc", "exit 0", "service")])
+    with pytest.raises(LaunchError, match="'svc' \\(service\\)"):
+        Launcher(scenario, out=io.StringIO()).run()
+
+
+def test_ros_arguments_and_scenario_file(tmp_path) -> None:
+    (tmp_path / "agent.yaml").write_text("{}\n")
+    f = tmp_path / "s.yaml"
+    f.write_text(
+        "name: x\nenv: {ROS_DOMAIN_ID: 7}\nprocesses:\n"
+        "  - {name: a, command: automerge_agent, namespace: /r1, params_file: agent.yaml,"
+        " params: {rate: 2.0, flag: true, topics: [/points, /imu]}, remap: {points: velodyne_points}}\n"
+    )
+    scenario = load_scenario(f)
+    assert scenario.env == {"ROS_DOMAIN_ID": "7"}
+    argv = scenario.processes[0].argv(tmp_path)
+    assert argv == ["automerge_agent", "--ros-args", "-r", "__ns:=/r1", "-r", "points:=velodyne_points",
+                    "--params-file", str(tmp_path / "agent.yaml"), "-p", "rate:=2.0", "-p", "flag:=true",
+                    "-p", "topics:=[/points,/imu]"]
+
+
+def test_unknown_scenario_keys_are_rejected(tmp_path) -> None:
+    f = tmp_path / "s.yaml"
+    f.write_text("name: x\nprocesses:\n  - {name: a, command: x, rolle: task}\n")
+    with pytest.raises(ConfigError, match="rolle"):
+        load_scenario(f)
