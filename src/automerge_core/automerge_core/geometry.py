@@ -17,6 +17,7 @@ __all__ = [
     "xyz_quat_to_T",
     "yaw_of",
     "rot_z",
+    "principal_yaw",
 ]
 
 
@@ -66,3 +67,24 @@ def rot_z(yaw_rad: float) -> np.ndarray:
     """3x3 rotation about z."""
     c, s = np.cos(yaw_rad), np.sin(yaw_rad)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def principal_yaw(points: np.ndarray) -> float:
+    """Direction [rad, in (-pi/2, pi/2]] of the largest horizontal spread of a cloud, or NaN.
+
+    points: (N, >= 2) array; only x and y (the first two columns) count. The
+    direction is that of the principal axis of their covariance, an axis, so
+    defined up to 180 deg. NaN where it is undefined: fewer than 3 points, or a
+    spread without a preferred direction (equal x and y variances and no
+    covariance, e.g. all points in one place). A nearly isotropic spread still
+    gets the direction its covariance has, however weak.
+    """
+    xy = np.asarray(points)[:, :2]
+    if len(xy) < 3:
+        return float("nan")
+    d = xy - xy.mean(axis=0)
+    cxx, cyy, cxy = (d[:, 0] ** 2).mean(), (d[:, 1] ** 2).mean(), (d[:, 0] * d[:, 1]).mean()
+    if cxy == 0.0 and cxx == cyy:
+        return float("nan")
+    yaw = 0.5 * float(np.arctan2(2.0 * cxy, cxx - cyy))
+    return yaw + np.pi if yaw <= -np.pi / 2 else yaw

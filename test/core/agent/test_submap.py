@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from automerge_core.geometry import make_T, rot_z, transform_points
+from automerge_core.geometry import make_T, principal_yaw, rot_z, transform_points
 from automerge_core.agent.submap import (
     KeyframeConfig,
     KeyframeSelector,
@@ -12,7 +12,6 @@ from automerge_core.agent.submap import (
     SubmapConfig,
     SubmapStore,
     VoxelMap,
-    principal_yaw,
     voxel_downsample,
 )
 
@@ -168,4 +167,9 @@ def test_principal_yaw():
     line = np.c_[rng.uniform(-20, 20, 1000), rng.normal(0, 0.5, 1000), np.zeros(1000)]
     yaw = principal_yaw(line @ rot_z(0.3).T)
     assert abs(yaw - 0.3) < 0.02
-    assert np.isnan(principal_yaw(np.zeros((2, 3))))
+    assert principal_yaw(-(line @ rot_z(0.3).T)[:, :2]) == yaw  # an axis (turned by 180 deg); x, y suffice
+    assert principal_yaw(np.c_[np.zeros(5), np.arange(5.0)]) == np.pi / 2  # along y: range (-pi/2, pi/2]
+    assert np.isnan(principal_yaw(np.zeros((2, 3))))  # fewer than 3 points
+    assert np.isnan(principal_yaw(np.ones((9, 3))))  # one place: no direction
+    square = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])
+    assert np.isnan(principal_yaw(square))  # isotropic spread

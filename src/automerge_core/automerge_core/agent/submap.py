@@ -21,6 +21,7 @@ import numpy as np
 
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T, transform_points
+from automerge_core.geometry import principal_yaw  # noqa: F401 - until agent/pipeline.py imports it from geometry
 
 __all__ = [
     "KeyframeConfig",
@@ -32,7 +33,6 @@ __all__ = [
     "KeyframeSelector",
     "SubmapBuilder",
     "SubmapStore",
-    "principal_yaw",
 ]
 
 # 21 bits per axis (signed, +-2^20 voxels): +-524 km at 0.5 m voxels.
@@ -183,23 +183,6 @@ class VoxelMap:
             return np.zeros((0, 3))
         P = self.points()
         return P[np.sum((P - center[None, :]) ** 2, axis=1) <= radius_m * radius_m]
-
-
-def principal_yaw(points: np.ndarray) -> float:
-    """Direction (rad, in [-pi/2, pi/2)) of the largest horizontal spread of a cloud, or NaN."""
-    if len(points) < 3:
-        return float("nan")
-    xy = points[:, :2] - points[:, :2].mean(axis=0)
-    cov = xy.T @ xy / len(xy)
-    w, v = np.linalg.eigh(cov)
-    if w[1] <= 1.0001 * w[0]:
-        return float("nan")  # isotropic: no principal direction
-    yaw = float(np.arctan2(v[1, 1], v[0, 1]))
-    if yaw >= np.pi / 2:
-        yaw -= np.pi
-    elif yaw < -np.pi / 2:
-        yaw += np.pi
-    return yaw
 
 
 @dataclass

@@ -36,8 +36,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from automerge_core.descriptor._points import finite_points
 from automerge_core.descriptor.scancontext import estimate_ground_z
-from automerge_core.errors import ConfigError, InputError
+from automerge_core.errors import ConfigError
 
 __all__ = ["BevSpectrumConfig", "BevSpectrum"]
 
@@ -87,11 +88,7 @@ class BevSpectrum:
 
     def image(self, points: np.ndarray) -> np.ndarray:
         """(cells, cells) bird's-eye view: highest point above the ground per cell (0 where empty)."""
-        pts = np.asarray(points)
-        if pts.ndim != 2 or pts.shape[1] < 3:
-            raise InputError(f"expected an (N, 3) point array, got shape {pts.shape}")
-        pts = pts[:, :3].astype(np.float64, copy=False)
-        pts = pts[np.isfinite(pts).all(axis=1)]
+        pts = finite_points(points)
         c = self.config
         img = np.zeros(self.cells * self.cells)
         if len(pts) == 0:

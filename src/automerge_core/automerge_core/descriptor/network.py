@@ -64,9 +64,11 @@ from torch import nn
 from torch.nn import functional as F
 
 from automerge_core.config import from_dict, to_dict
+from automerge_core.descriptor._points import finite_points
 from automerge_core.descriptor.bev_spectrum import BevSpectrum, BevSpectrumConfig
 from automerge_core.descriptor.scancontext import estimate_ground_z
-from automerge_core.errors import ConfigError, InputError
+from automerge_core.errors import ConfigError
+from automerge_core.geometry import principal_yaw
 
 __all__ = [
     "NetworkConfig",
@@ -170,23 +172,6 @@ class NetworkConfig:
 # ----------------------------------------------------------------------------- preprocessing
 
 
-def _as_points(points: np.ndarray) -> np.ndarray:
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise InputError(f"expected an (N, 3) point array, got shape {pts.shape}")
-    pts = pts[:, :3].astype(np.float64, copy=False)
-    return pts[np.isfinite(pts).all(axis=1)]
-
-
-def principal_yaw(xy: np.ndarray) -> float:
-    """Direction [rad] of the principal axis of 2-D points (defined up to 180 deg)."""
-    if len(xy) < 3:
-        return 0.0
-    d = xy - xy.mean(axis=0)
-    cxx, cyy, cxy = (d[:, 0] ** 2).mean(), (d[:, 1] ** 2).mean(), (d[:, 0] * d[:, 1]).mean()
-    return 0.5 * float(np.arctan2(2.0 * cxy, cxx - cyy))
-
-
 def edge_yaw(xy: np.ndarray, cell_m: float = 0.5) -> float:
     """Dominant orientation [rad] of the edges in a bird's-eye occupancy image, modulo 90 deg.
 
@@ -200,6 +185,8 @@ def edge_yaw(xy: np.ndarray, cell_m: float = 0.5) -> float:
     if len(xy) < 3:
         return 0.0
     base = principal_yaw(xy)
+    if np.isnan(base):  # no principal axis: any frame serves
+        base = 0.0
     c, s = np.cos(base), np.sin(base)
     local = np.column_stack([c * xy[:, 0] + s * xy[:, 1], -s * xy[:, 0] + c * xy[:, 1]])
     # cells counted from the centroid: a 180-deg flip of the frame maps the grid onto itself
@@ -222,7 +209,7 @@ def preprocess_points(
     rng: point sampling; None samples deterministically (seed 0) so that the
     same cloud always gives the same descriptor.
     """
-    pts = _as_points(points)
+    pts = finite_points(points)
     rng = rng if rng is not None else np.random.default_rng(0)
     out = np.zeros((cfg.num_points, 3), dtype=np.float32)
     if len(pts) == 0:
@@ -255,7 +242,7 @@ def preprocess_projection(points: np.ndarray, cfg: NetworkConfig) -> np.ndarray:
     Per pixel the nearest point wins; channels: 1 - range/max_range, height above
     ground / max_height_m, occupancy. Column j covers azimuth [-pi + j*dA, -pi + (j+1)*dA).
     """
-    pts = _as_points(points)
+    pts = finite_points(points)
     img = np.zeros((3, cfg.proj_rows, cfg.proj_cols), dtype=np.float32)
     if len(pts) == 0:
         return img

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from automerge_core.errors import InputError
+from automerge_core.descriptor._points import finite_points
 
 __all__ = ["ScanContextConfig", "ScanContext", "distance", "distances", "estimate_ground_z"]
 
@@ -58,14 +58,6 @@ def estimate_ground_z(points: np.ndarray, *, percentile: float = 5.0) -> float:
     return float(np.percentile(points[:, 2], percentile))
 
 
-def _check_points(points: np.ndarray) -> np.ndarray:
-    pts = np.asarray(points)
-    if pts.ndim != 2 or pts.shape[1] < 3:
-        raise InputError(f"expected an (N, 3) point array, got shape {pts.shape}")
-    pts = pts[:, :3].astype(np.float64, copy=False)
-    return pts[np.isfinite(pts).all(axis=1)]
-
-
 class ScanContext:
     """The Scan Context descriptor; registry name ``"scancontext"``."""
 
@@ -81,7 +73,7 @@ class ScanContext:
     def matrix(self, points: np.ndarray) -> np.ndarray:
         """The (num_rings, num_sectors) float32 Scan Context of a cloud in the keyframe frame."""
         c = self.config
-        pts = _check_points(points)
+        pts = finite_points(points)
         sc = np.zeros((c.num_rings, c.num_sectors), dtype=np.float32)
         if len(pts) == 0:
             return sc
