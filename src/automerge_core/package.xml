@@ -6,6 +6,15 @@
   <description>AutoMerge algorithms as a pure Python library (no ROS imports).</description>
   <maintainer email="maintainers@automerge.dev">AutoMerge maintainers</maintainer>
   <license>Apache-2.0</license>
+
+  <!-- The Python dependencies of setup.py (install_requires), by rosdep key where one exists;
+       rosbags and kiss-icp come from pip (requirements.lock), as do the extras torch and open3d. -->
+  <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-scipy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <exec_depend>python3-matplotlib</exec_depend>
+  <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>gtsam</exec_depend>
   <export>
     <build_type>ament_python</build_type>
   </export>
