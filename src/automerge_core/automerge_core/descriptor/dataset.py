@@ -66,10 +66,10 @@ class SubmapConfig:
     drift_length_m: float = 30.0
 
 
-# The agent's odometry on the simulated VLP-16 drives before its tilt came from the gyro
-# (session 6; still about what an agent without an IMU has): rotation error 1.8 deg median
-# over 50 m, 0.7 m vertically, sub-map ground 0.55-0.62 m about a plane. With the gyro:
-# 0.2-0.3 deg and 0.18-0.19 m (bench/eval_place_agent.py).
+# About the drift of an agent's odometry whose roll and pitch come from KISS-ICP (an agent
+# without an IMU) on the simulated VLP-16 drives: its sub-maps are blurred the way the
+# agent's were before the gyro carried the tilt (bench/eval_place_agent.py; the measured
+# drift: docs/results.md, "Place recognition on the agent's sub-maps").
 ODOMETRY_DRIFT = {"drift_tilt_deg": 1.0, "drift_yaw_deg": 0.5, "drift_z_m": 0.4}
 
 

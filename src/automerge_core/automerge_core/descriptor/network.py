@@ -8,8 +8,8 @@ Two branches see the same sub-map (keyframe frame, z up):
   (PointNet local features), NetVLAD, a fully connected layer.
   Yaw handling: the cloud is rotated onto its dominant edge orientation modulo
   90 deg (:func:`edge_yaw`: facades and kerbs of a street grid; for crops 3 m
-  apart on the demo city it agrees within 2.9 deg in 9 of 10 keyframes, the
-  principal axis of the point spread used before only within 13 deg), the box is
+  apart on the demo city it agrees within 2.9 deg in 9 of 10 keyframes, steadier
+  than the principal axis of the point spread: docs/results.md), the box is
   cut in that frame, and the points
   are symmetrized (a quarter of them plus their copies rotated by 90, 180 and 270
   deg, which removes the ambiguity of that orientation): the point input is exactly
@@ -22,8 +22,8 @@ Two branches see the same sub-map (keyframe frame, z up):
   whose DFT magnitudes ignore it too (exactly for 180 deg, otherwise up to the
   image's cells: cosine above 0.995 in the tests). The projection, seen from the keyframe's
   origin, changes when a robot drives the other lane; this part does not. On the
-  validation city the hand-crafted vector alone has a Recall@1 of 0.87, as high as
-  the whole network before it; with it the point branch rose from 0.2 to 0.94.
+  validation city the hand-crafted vector alone has a Recall@1 of 0.87 (model card;
+  what it added to the network: docs/results.md).
 * projection branch: spherical projection of the points within
   ``proj_max_range_m`` (rows: elevation, columns: azimuth; channels: nearness,
   height above ground, occupancy), convolutions with circular padding along the
