@@ -1,8 +1,31 @@
-# Parameters of the automerge_agent node (mirror of automerge_core.agent.pipeline.AgentConfig;
-# field docs in its docstrings). Load offline with
-#   automerge_core.config.load_yaml(AgentConfig, "config/agent.yaml")
+# Parameters of the automerge_agent node: every field of automerge_core.node_config.AgentNodeConfig
+# (the node's own: queues, sensor sync, re-sending, signing) and of
+# automerge_core.agent.pipeline.AgentConfig (the pipeline's), with their defaults; each field's
+# meaning and units are in those classes' docstrings. `automerge merge --config config/agent.yaml`
+# reads this file too; offline: automerge_core.node_config.load_node_parameters(path, "automerge_agent").
 /**/automerge_agent:
   ros__parameters:
+    # -- the node's own (AgentNodeConfig) --
+    agent_id: ""                 # empty: the namespace ('/' -> '_'); names the segments and topics
+    sensors_reliable: false      # true for a bag player (nothing lost, keyframes equal `automerge merge`'s)
+    points_queue_depth: 50       # best-effort scan queue [messages]
+    imu_queue_depth: 1000        # best-effort IMU queue [messages]
+    idle_flush_s: 3.0            # wall time without a scan [s] before pending sub-maps are sent
+    warn_period_s: 5.0           # at most one warning per reason per this many seconds
+    sync:                        # scans and IMU merged in stamp order (automerge_core.link.sync)
+      expect_imu: true           # the first scan waits imu_silence_wall_s for a first IMU sample
+      imu_silence_s: 0.5         # scans this far [s, sensor time] ahead of the newest IMU stamp...
+      imu_silence_wall_s: 3.0    # ...and no IMU arrival for this long [s, wall]: the IMU is silent
+      imu_max_lag_s: 30.0        # IMU stamps this far behind while arriving: another clock [s]
+      max_lookahead_s: 0.5       # cap on a scan's sweep duration [s]
+      shed_load: true            # best-effort sensors only: skip every other scan while lagging
+      max_lag_s: 1.0             # lag behind the sensor [s] beyond which scans are shed
+    outbox:                      # re-sending of unacknowledged keyframes (automerge_core.link.outbox)
+      resend_after_s: 5.0
+      resend_batch: 200
+    auth:
+      keys_file: ""              # secure profile: sign descriptors with this robot's key
+    # -- the pipeline's (AgentConfig) --
     odometry:
       max_range_m: 100.0
       min_range_m: 1.0

@@ -1,9 +1,18 @@
-# Parameters of the automerge_server node (mirror of automerge_core.server.merge_server.ServerConfig;
-# field docs in the docstrings of ServerConfig, LcdConfig, RegistrationConfig,
-# ClusteringConfig, BackendConfig and StoreConfig). Load offline with
-#   automerge_core.config.load_yaml(ServerConfig, "config/server.yaml")
+# Parameters of the automerge_server node: every field of automerge_core.node_config.ServerNodeConfig
+# (the node's own) and of automerge_core.server.merge_server.ServerConfig (with LcdConfig,
+# RegistrationConfig, ClusteringConfig, BackendConfig, StoreConfig, AuthConfig), with their
+# defaults; meaning and units in those classes' docstrings. `automerge merge --config` reads this
+# file too; offline: automerge_core.node_config.load_node_parameters(path, "automerge_server").
 /**/automerge_server:
   ros__parameters:
+    # -- the node's own (ServerNodeConfig) --
+    store_path: ""                    # SQLite keyframe store; empty: in memory (a restart loses all)
+    out_dir: results/server           # where /automerge/save_results writes by default
+    update_period_s: 2.0              # server updates (corrections, status, acks) [s]
+    geometry_request_timeout_s: 5.0   # an unanswered geometry request is sent again [s]
+    map_frame_prefix: automerge/map_  # a cluster's map frame: this + its anchor segment's id
+    map_period_s: 10.0                # /automerge/merged_map period [s] while subscribed; 0: never
+    # -- the server's (ServerConfig) --
     lcd:
       sequence_length: 7
       max_sequence_cost: 0.35

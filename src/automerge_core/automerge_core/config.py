@@ -16,7 +16,8 @@ from typing import Any, TypeVar
 
 from automerge_core.errors import ConfigError
 
-__all__ = ["from_dict", "to_dict", "load_yaml", "flatten", "unflatten", "dump_yaml"]
+__all__ = ["from_dict", "to_dict", "load_yaml", "flatten", "unflatten", "dump_yaml", "read_parameter_file",
+           "split_parameters"]
 
 T = TypeVar("T")
 
@@ -134,28 +135,69 @@ def unflatten(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+def _read_mapping(path: str | Path) -> dict[str, Any]:
+    import yaml
+
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as exc:
+        raise ConfigError(f"cannot read {path}: {exc}") from exc
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
+    return data
+
+
+def _parameters(body: Any, where: str) -> dict[str, Any]:
+    """A node's nested parameters from its section (``ros__parameters`` unwrapped, dotted names nested)."""
+    body = body or {}
+    if not isinstance(body, dict):
+        raise ConfigError(f"{where}: expected a mapping")
+    if "ros__parameters" in body:
+        body = body["ros__parameters"] or {}
+    return unflatten(flatten(body))
+
+
+def read_parameter_file(path: str | Path) -> dict[str, dict[str, Any]]:
+    """The sections of a ROS 2 parameter file: node name -> nested parameters.
+
+    ``<node>: {ros__parameters: {...}}`` with dotted names allowed; ``/**/`` and a
+    leading ``/`` are stripped from the node names.
+    """
+    return {str(name).removeprefix("/**/").lstrip("/"): _parameters(body, f"{path}: {name}")
+            for name, body in _read_mapping(path).items()}
+
+
+def split_parameters(params: dict[str, Any], *classes: type, where: str = "") -> list[dict[str, Any]]:
+    """Route a node's nested parameters to the config classes that declare them (by
+    top-level field), one dict per class; a key no class declares raises ConfigError."""
+    parts: list[dict[str, Any]] = [{} for _ in classes]
+    owners = {name: k for k, cls in enumerate(classes) for name in _field_types(cls)}
+    unknown = sorted(key for key in params if key not in owners)
+    if unknown:
+        raise ConfigError(f"{where + ': ' if where else ''}unknown parameter(s) {', '.join(unknown)}; "
+                          f"known: {', '.join(sorted(owners))}")
+    for key, value in params.items():
+        parts[owners[key]][key] = value
+    return parts
+
+
 def load_yaml(cls: type[T], path: str | Path, *, section: str | None = None) -> T:
     """Load ``cls`` from a YAML file.
 
     Accepts either the plain nested mapping, or a ROS 2 parameter file
     (``<node>: {ros__parameters: {...}}``) whose parameters may be dotted.
     ``section`` picks one top-level key (a node name) when the file has several.
+    For a node's file, which also holds the node's own parameters, see
+    :func:`automerge_core.node_config.load_node_parameters`.
     """
-    import yaml
-
-    text = Path(path).read_text()
-    data = yaml.safe_load(text) or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level")
+    data = _read_mapping(path)
     if section is not None and section in data:
         data = data[section]
     elif len(data) == 1:
         (only,) = data.values()
         if isinstance(only, dict) and "ros__parameters" in only:
             data = only
-    if isinstance(data, dict) and "ros__parameters" in data:
-        data = data["ros__parameters"] or {}
-    return from_dict(cls, unflatten(flatten(data)))
+    return from_dict(cls, _parameters(data, str(path)))
 
 
 def dump_yaml(obj: Any) -> str:

@@ -9,31 +9,25 @@ Subscribes  <ns>/points (PointCloud2, sensor QoS), <ns>/imu (sensor_msgs/Imu, op
 Publishes   <ns>/odom (nav_msgs/Odometry), /automerge/descriptors (SubmapDescriptor),
             /automerge/geometry (KeyframeGeometry, on request), <ns>/global_pose
             (PoseStamped in the merged map frame, once corrected), <ns>/global_path
-            (Path of keyframes), <ns>/automerge/diagnostics (DiagnosticArray: counters).
+            (Path of keyframes), <ns>/automerge/diagnostics (DiagnosticArray: counters,
+            lag behind the sensor, scans processed without their IMU samples).
 
-The node is an adapter: all processing is automerge_core.agent.pipeline.AgentPipeline.
-
-Nothing is lost on a lossy link: descriptors the server has not acknowledged
-``resend_after_s`` before its latest sign of life (an ack, or a status: a server
-that holds nothing of this agent sends it no ack) are published again (the
-server drops duplicates); while the server is silent nothing is re-sent (it gets
-the transient-local history when it comes back). A restarted robot never writes
-into a segment the server holds from its earlier run: the acks name those ids,
-the pipeline skips them, and a segment already sent under such an id is moved to
-a fresh one and re-sent. With ``auth_keys_file`` every descriptor carries an
-HMAC (automerge_core.link.auth) under this agent's key.
+The node is an adapter: scans and IMU samples go through
+automerge_core.link.sync.SensorSync (the stamp order `automerge merge` uses, so
+the keyframes equal the offline ones), then automerge_core.agent.AgentPipeline;
+what is sent, acknowledged and re-sent is automerge_core.link.outbox.Outbox.
+Parameters: automerge_core.node_config.AgentNodeConfig (this node's own) and
+automerge_core.agent.AgentConfig (the pipeline's), both in config/agent.yaml.
 """
 
 from __future__ import annotations
 
-import bisect
 import dataclasses
 import functools
 import os
 import sys
 import threading
 import time
-from collections import deque
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -45,9 +39,13 @@ from rclpy.node import Node
 from sensor_msgs.msg import Imu, PointCloud2
 
 from automerge_core.agent.pipeline import AgentConfig, AgentPipeline
-from automerge_core.link.auth import descriptor_tag, load_keys
 from automerge_core.errors import ConfigError, InputError
-from automerge_core.types import ImuSample, Keyframe, Scan
+from automerge_core.link.auth import descriptor_tag, load_keys
+from automerge_core.link.outbox import Outbox
+from automerge_core.link.segment_ids import check_agent_id
+from automerge_core.link.sync import SensorSync
+from automerge_core.node_config import AgentNodeConfig
+from automerge_core.types import Keyframe, Scan
 from automerge_msgs.msg import (
     AgentCorrection,
     DescriptorAck,
@@ -89,32 +87,21 @@ def _exclusive(callback):
 class AgentNode(Node):
     def __init__(self) -> None:
         super().__init__("automerge_agent")
-        ns = self.get_namespace().strip("/")
-        self.agent_id: str = self.declare_parameter("agent_id", ns.replace("/", "_") or "agent").value
-        self.idle_flush_s = float(self.declare_parameter("idle_flush_s", 3.0).value)
-        self.warn_period_s = float(self.declare_parameter("warn_period_s", 5.0).value)
-        # Sensor-data QoS (best effort) with a deep queue: a momentarily slow agent
-        # catches up instead of losing scans (KISS-ICP wants consecutive sweeps).
-        points_depth = int(self.declare_parameter("points_queue_depth", 50).value)
-        # Reliable only when the publisher is (a bag player); drivers publish best effort.
-        # Scans and IMU both: a best-effort IMU reader of a fast replay lost 2/3 of the
-        # samples on a loaded machine, and with them the tilt the offline run gets.
-        sensors_reliable = bool(self.declare_parameter("sensors_reliable", False).value)
-        imu_depth = int(self.declare_parameter("imu_queue_depth", 1000).value)
-        # Scans wait (up to this long) for the IMU samples of their sweep: the two topics
-        # arrive in any order, and a scan processed before its IMU gets a worse tilt.
-        self.imu_sync_wait_s = float(self.declare_parameter("imu_sync_wait_s", 0.5).value)
-        self.resend_after_s = float(self.declare_parameter("resend_after_s", 5.0).value)
-        self.resend_batch = int(self.declare_parameter("resend_batch", 200).value)
-        keys_file = self.declare_parameter("auth_keys_file", "").value
+        self.params: AgentNodeConfig = declare_config(self, AgentNodeConfig)
         self.config: AgentConfig = declare_config(self, AgentConfig)
         reject_unknown_parameters(self)
+        p = self.params
+        ns = self.get_namespace().strip("/")
+        self.agent_id = check_agent_id(p.agent_id or ns.replace("/", "_") or "agent", ros_name=True)
         self.pipeline = AgentPipeline(self.config, self.agent_id)
+        self.outbox = Outbox(p.outbox, self.pipeline)
+        # A replay (reliable) is never shed: every scan of the bag, as offline.
+        self.sync = SensorSync(dataclasses.replace(p.sync, shed_load=p.sync.shed_load and not p.sensors_reliable))
         self.key: bytes | None = None
-        if keys_file:
-            keys = load_keys(keys_file)
+        if p.auth.keys_file:
+            keys = load_keys(p.auth.keys_file)
             if self.agent_id not in keys:
-                raise ConfigError(f"{keys_file} has no key for agent {self.agent_id!r}")
+                raise ConfigError(f"{p.auth.keys_file} has no key for agent {self.agent_id!r}")
             self.key = keys[self.agent_id]
         prefix = f"{ns}/" if ns else ""
         self.odom_frame, self.sensor_frame = f"{prefix}odom", f"{prefix}lidar"
@@ -131,15 +118,17 @@ class AgentNode(Node):
         # messages must not share one: rclpy's executor offers a busy mutually exclusive
         # group's entities in a fixed order, so a scan backlog (an agent behind its sensor)
         # starved corrections, acks and geometry requests until the stream ended. The
-        # pipeline is shared by the two, hence the lock; waits are at most one scan.
+        # pipeline and outbox are shared by the two (self._lock; waits are at most one
+        # scan); the sync is shared with the IMU thread (self._sync_lock, held briefly),
+        # so IMU samples are taken while a scan registers.
         self._lock = threading.RLock()
+        self._sync_lock = threading.Lock()
         scans, control = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
         self.create_subscription(PointCloud2, "points", self._on_points,
-                                 qos.PLAYBACK if sensors_reliable else qos.sensor(points_depth), callback_group=scans)
-        # The IMU only queues its samples: rclpy takes one message per subscription per
-        # executor round, so behind a scan's 75 ms registration 200 Hz of IMU would fall
-        # ever further behind.
-        self.create_subscription(Imu, "imu", self._on_imu, qos.PLAYBACK if sensors_reliable else qos.sensor(imu_depth),
+                                 qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.points_queue_depth),
+                                 callback_group=scans)
+        self.create_subscription(Imu, "imu", self._on_imu,
+                                 qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.imu_queue_depth),
                                  callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(AgentCorrection, "automerge/correction", self._on_correction, qos.CORRECTIONS,
                                  callback_group=control)
@@ -149,34 +138,20 @@ class AgentNode(Node):
         self.create_subscription(MergeStatus, "/automerge/status", self._on_server_alive, qos.STATUS,
                                  callback_group=control)
         self.create_timer(1.0, self._on_timer, callback_group=control)
-        # Woken by the IMU thread once the first waiting scan has its samples (no polling),
-        # and by the scan thread itself while scans wait.
+        # Wakes the scan thread: the IMU thread once a waiting scan may have its samples,
+        # the scan thread itself while scans are ready, the timer for wall-clock rules.
         self._wake_scans = self.create_guard_condition(self._drain, callback_group=scans)
 
         self.corrections: dict[str, tuple[int, str, np.ndarray]] = {}  # segment -> (revision, map frame, T)
-        # Sent keyframes per segment, without their sub-maps (those live in the bounded
-        # pipeline store): poses for the Path, descriptors for re-sending.
-        self.keyframes: dict[str, list[Keyframe]] = {}
-        self._sent_at: dict[tuple[str, int], float] = {}  # last publication of the unacknowledged (monotonic s)
-        self._acked: dict[str, int] = {}  # segment -> contiguous keyframes the server holds
-        self._server_seen: float | None = None  # last ack or status received (monotonic s)
-        self.link = {"resent": 0, "segments_renamed": 0}
-        self.imu_sync_timeouts = 0
         self.rejected: dict[str, int] = {}
         self._last_warn: dict[str, float] = {}
-        self._last_scan_wall = None
+        self._last_scan_wall: float | None = None
+        self._lag_s = 0.0
         self._flushed = True
-        self._waiting: deque[Scan] = deque()  # scans waiting for their IMU samples
-        self._head_since = 0.0  # when the first waiting scan started to wait (monotonic s)
-        self._last_imu_ns: int | None = None
-        # IMU samples reach the pipeline merged in stamp order with the scans, as a bag is
-        # read offline: a node lagging behind its sensors would otherwise push the IMU
-        # window tens of seconds ahead of the scan it processes (bounded: 100,000 samples).
-        self._imu_queue: deque[ImuSample] = deque(maxlen=100_000)
         self.get_logger().info(
             f"agent {self.agent_id!r}: descriptor {self.config.descriptor.model}, "
-            f"keyframes every {self.config.keyframe.spacing_m} m"
-        )
+            f"keyframes every {self.config.keyframe.spacing_m} m, sensors "
+            f"{'reliable (replay)' if p.sensors_reliable else 'best effort (live driver)'}")
         if os.environ.get("RMW_IMPLEMENTATION", "rmw_fastrtps_cpp") == "rmw_fastrtps_cpp" and \
                 not os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE"):
             self.get_logger().info(
@@ -185,12 +160,15 @@ class AgentNode(Node):
                 "config/fastdds_large_data.xml (README, Deployment)")
 
     # -- input ---------------------------------------------------------------
+    def _warn(self, reason: str, text: str) -> None:
+        now = time.monotonic()
+        if now - self._last_warn.get(reason, -1e9) >= self.params.warn_period_s:  # rate-limited
+            self._last_warn[reason] = now
+            self.get_logger().warn(text)
+
     def _reject(self, reason: str, detail: str) -> None:
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        now = time.monotonic()
-        if now - self._last_warn.get(reason, -1e9) >= self.warn_period_s:  # rate-limited
-            self._last_warn[reason] = now
-            self.get_logger().warn(f"skipped input ({reason}, {self.rejected[reason]} so far): {detail}")
+        self._warn(reason, f"skipped input ({reason}, {self.rejected[reason]} so far): {detail}")
 
     def _on_points(self, msg: PointCloud2) -> None:
         try:
@@ -198,45 +176,59 @@ class AgentNode(Node):
         except (InputError, ValueError, TypeError) as exc:
             self._reject("malformed_cloud", str(exc))
             return
-        with self._lock:
-            self._last_scan_wall, self._flushed = time.monotonic(), False
-            if not self._waiting:
-                self._head_since = self._last_scan_wall
-            self._waiting.append(scan)
+        now = time.monotonic()
+        with self._sync_lock:
+            self.sync.add_scan(scan, now)
+        self._last_scan_wall, self._flushed = now, False
         self._drain()
 
-    def _imu_pending(self, scan: Scan) -> bool:
-        """True while the scan should wait for IMU samples up to its stamp (as a bag is read offline)."""
-        last = self._last_imu_ns  # written by the IMU thread
-        if last is None or last >= scan.stamp_ns:
-            return False  # no IMU on this robot, or it caught up
-        if last < scan.stamp_ns - 1_000_000_000:
-            return False  # the IMU went silent
-        return time.monotonic() - self._head_since < self.imu_sync_wait_s and len(self._waiting) < 100
+    def _on_imu(self, msg: Imu) -> None:
+        try:
+            sample = imu_to_sample(msg)
+        except (InputError, ValueError) as exc:
+            self._reject("malformed_imu", str(exc))
+            return
+        with self._sync_lock:
+            self.sync.add_imu(sample, time.monotonic())
+            waiting = self.sync.waiting_scans
+        if waiting:
+            self._wake_scans.trigger()
 
     def _drain(self, force: bool = False) -> None:
-        """Process the first waiting scan once its IMU samples are in, and wake the scan
-        thread for the next: one scan per callback leaves the lock free in between for
-        the server's messages. Forced (the stream went idle, a stop): every waiting scan."""
-        while True:
-            with self._lock:
-                if not self._waiting or (not force and self._imu_pending(self._waiting[0])):
-                    return
-                scan = self._waiting.popleft()
-                self._head_since = time.monotonic()
-                if self._last_imu_ns is not None and self._last_imu_ns < scan.stamp_ns:
-                    self.imu_sync_timeouts += 1  # processed without all of its IMU samples
-                self._process_scan(scan)
-                if not force:
-                    if self._waiting:
-                        self._wake_scans.trigger()
-                    return
+        """Process the next scan the sync releases (with the IMU samples before it), and
+        wake the scan thread for the one after: one scan per callback leaves the lock free
+        in between for the server's messages. Forced (the stream went idle, a stop):
+        everything waiting."""
+        now = time.monotonic()
+        with self._sync_lock:
+            items = self.sync.flush() if force else self.sync.pop(now, max_scans=1)
+            self._lag_s = self.sync.lag_s(now)
+            more = bool(self.sync.waiting_scans)
+            events = self.sync.take_events()
+        with self._lock:
+            for event in events:
+                self._report(event)
+            for item in items:
+                if isinstance(item, Scan):
+                    self._process_scan(item)
+                else:
+                    self.pipeline.add_imu(item)
+        if items and more and not force:
+            self._wake_scans.trigger()
+
+    def _report(self, event) -> None:
+        """A sync event, reported at once (warning and diagnostics), not only counted."""
+        if event.kind == "scan_without_imu":
+            self._warn("scan_without_imu", f"scan {event.stamp_ns} processed without its IMU samples "
+                       f"({event.reason}; {event.count} so far): the IMU is silent")
+            self._publish_diagnostics()
+        elif event.kind == "shedding":
+            self._warn("shedding", f"{event.lag_s:.1f} s behind the sensor: skipping every other scan "
+                       f"until caught up ({event.count} shed so far)")
+        elif event.kind == "caught_up":
+            self.get_logger().info(f"caught up with the sensor ({event.count} scans shed)")
 
     def _process_scan(self, scan: Scan) -> None:
-        while self._imu_queue and self._imu_queue[0].stamp_ns <= scan.stamp_ns:
-            self.pipeline.add_imu(self._imu_queue.popleft())
-        while self._imu_queue and self._imu_queue[0].stamp_ns > scan.stamp_ns + 60_000_000_000:
-            self.pipeline.add_imu(self._imu_queue.popleft())  # a stray far-future stamp must not block the rest
         try:
             keyframes = self.pipeline.add_scan(scan)
         except InputError as exc:  # the pipeline counts its own skips; this is a last guard
@@ -246,26 +238,9 @@ class AgentNode(Node):
             self._publish_odometry(scan.stamp_ns)
         self._send(keyframes)
 
-    def _on_imu(self, msg: Imu) -> None:
-        try:
-            sample = imu_to_sample(msg)
-        except (InputError, ValueError) as exc:
-            self._reject("malformed_imu", str(exc))
-            return
-        # Only queued here (deque appends are thread-safe); the scan side feeds the pipeline.
-        self._imu_queue.append(sample)
-        self._last_imu_ns = int(sample.stamp_ns)
-        try:
-            if sample.stamp_ns >= self._waiting[0].stamp_ns:
-                self._wake_scans.trigger()
-        except IndexError:  # no scan waiting (or the scan thread just took it)
-            pass
-
     # -- output --------------------------------------------------------------
     def _send(self, keyframes: list[Keyframe]) -> None:
-        for kf in keyframes:
-            kf = dataclasses.replace(kf, submap=None)
-            self.keyframes.setdefault(kf.segment_id, []).append(kf)
+        for kf in self.outbox.add(keyframes):
             self._publish_descriptor(kf)
         if keyframes:
             self._publish_path()
@@ -275,7 +250,7 @@ class AgentNode(Node):
         if self.key is not None:
             msg.hmac = list(descriptor_tag(self.key, **descriptor_fields(msg)))
         self.pub_desc.publish(msg)
-        self._sent_at[(kf.segment_id, kf.index)] = time.monotonic()
+        self.outbox.mark_sent(kf, time.monotonic())
 
     def _publish_odometry(self, stamp_ns: int) -> None:
         T = self.pipeline.T_odom_sensor
@@ -318,7 +293,7 @@ class AgentNode(Node):
         path = Path()
         path.header.frame_id = map_frame
         path.header.stamp = self.get_clock().now().to_msg()
-        for kf in self.keyframes.get(segment, []):
+        for kf in self.outbox.keyframes.get(segment, []):
             pose = PoseStamped()
             pose.header.frame_id = map_frame
             pose.header.stamp = ns_to_stamp(kf.stamp_ns)
@@ -351,12 +326,13 @@ class AgentNode(Node):
             points = self.pipeline.get_submap(msg.segment_id, int(index))
             if points is None:
                 continue
-            kf = next((k for k in self.keyframes.get(msg.segment_id, []) if k.index == index), None)
+            kf = self.outbox.find(msg.segment_id, int(index))
+            stamp_ns = kf.stamp_ns if kf else 0
             out = KeyframeGeometry()
-            out.header.stamp = ns_to_stamp(kf.stamp_ns if kf else 0)
+            out.header.stamp = ns_to_stamp(stamp_ns)
             out.header.frame_id = self.sensor_frame
             out.agent_id, out.segment_id, out.keyframe_index = self.agent_id, msg.segment_id, int(index)
-            out.points = points_to_cloud(points, self.sensor_frame, kf.stamp_ns if kf else 0)
+            out.points = points_to_cloud(points, self.sensor_frame, stamp_ns)
             self.pub_geom.publish(out)
 
     @_exclusive
@@ -366,70 +342,26 @@ class AgentNode(Node):
         n = min(len(msg.segment_ids), len(msg.contiguous_until), len(msg.first_stamp_ns))
         if n != len(msg.segment_ids):
             self._reject("malformed_ack", "array lengths differ")
-        self._server_seen = time.monotonic()
-        # The latest ack is the whole truth: a segment it leaves out is not held (a server
-        # that lost its store gets everything again).
-        before, self._acked = self._acked, {}
-        for seg, held, first_stamp in zip(msg.segment_ids[:n], msg.contiguous_until[:n], msg.first_stamp_ns[:n]):
-            if self.pipeline.segment_index(seg) is None:
-                continue  # not one of this agent's ids
-            mine = self.keyframes.get(seg)
-            if mine:
-                if first_stamp and mine[0].index == 0 and mine[0].stamp_ns != int(first_stamp):
-                    self._move_segment(seg)  # the server holds this id from an earlier run
-                else:
-                    self._acked[seg] = int(held)
-                    for kf in mine[bisect.bisect_left(mine, before.get(seg, 0), key=lambda k: k.index):
-                                   self._first_unacked(seg)]:
-                        self._sent_at.pop((seg, kf.index), None)  # newly acknowledged: no more re-sends
-                continue
-            self.pipeline.reserve_segment_ids([seg])  # an earlier run's: never start it again
-            if seg in self.pipeline.segments:  # started under it, nothing sent yet
-                self._move_segment(seg)
+        resend = self.outbox.on_ack(msg.segment_ids[:n], msg.contiguous_until[:n], msg.first_stamp_ns[:n],
+                                    time.monotonic())
+        for old, new in self.outbox.renamed:
+            self.get_logger().warn(f"segment id {old!r} is held by the server from an earlier run: "
+                                   f"this run's data moves to {new!r}")
+            self.corrections.pop(old, None)
+        self.outbox.renamed.clear()
+        for kf in resend:
+            self._publish_descriptor(kf)
 
     def _on_server_alive(self, msg: MergeStatus) -> None:
         del msg
-        self._server_seen = time.monotonic()
-
-    def _move_segment(self, seg: str) -> None:
-        new = self.pipeline.rename_segment(seg)
-        self.link["segments_renamed"] += 1
-        self.get_logger().warn(f"segment id {seg!r} is held by the server from an earlier run: "
-                               f"this run's data moves to {new!r}")
-        moved = [dataclasses.replace(kf, segment_id=new) for kf in self.keyframes.pop(seg, [])]
-        for kf in moved:
-            self._sent_at.pop((seg, kf.index), None)  # the old id is never acknowledged: no entry may stay
-        self.corrections.pop(seg, None)
-        self._acked.pop(seg, None)
-        if moved:
-            self.keyframes[new] = moved
-            for kf in moved:
-                self._publish_descriptor(kf)
-
-    def _first_unacked(self, seg: str) -> int:
-        """Position in ``keyframes[seg]`` (sorted by index) of the first keyframe the server lacks."""
-        return bisect.bisect_left(self.keyframes.get(seg, []), self._acked.get(seg, 0), key=lambda kf: kf.index)
-
-    def _resend_unacked(self) -> None:
-        """Re-publish what the server had time to receive before it last spoke but does not hold."""
-        if self._server_seen is None:
-            return  # no server heard from yet: the transient-local history serves it when it comes
-        horizon = self._server_seen - self.resend_after_s
-        budget = self.resend_batch
-        for seg, kfs in self.keyframes.items():
-            for kf in kfs[self._first_unacked(seg):]:
-                if budget <= 0:
-                    return
-                if self._sent_at.get((seg, kf.index), 0.0) < horizon:
-                    self._publish_descriptor(kf)
-                    self.link["resent"] += 1
-                    budget -= 1
+        with self._lock:
+            self.outbox.server_alive(time.monotonic())
 
     # -- housekeeping ----------------------------------------------------------
     @_exclusive
     def _on_timer(self) -> None:
-        self._drain()
-        idle = self._last_scan_wall is not None and time.monotonic() - self._last_scan_wall > self.idle_flush_s
+        now = time.monotonic()
+        idle = self._last_scan_wall is not None and now - self._last_scan_wall > self.params.idle_flush_s
         if idle and not self._flushed:
             self._drain(force=True)
             # The stream paused (bag ended, link stalled, driver died): send the pending
@@ -441,22 +373,36 @@ class AgentNode(Node):
             self.get_logger().info(
                 f"stream idle: flushed; {st.get('scans', 0)} scans received, {st.get('scans_used', 0)} used, "
                 f"skipped {skipped or 'none'}, {len(self.pipeline.segments)} segment(s), "
-                f"{sum(map(len, self.keyframes.values()))} keyframes sent")
-        self._resend_unacked()
+                f"{self.outbox.sent()} keyframes sent, {self.sync.stats['scans_without_imu']} scans without IMU")
+        elif self.sync.waiting_scans:
+            self._wake_scans.trigger()  # wall-clock rules (a silent IMU) are judged in the scan thread
+        for kf in self.outbox.due(now):
+            self._publish_descriptor(kf)
         self._publish_diagnostics()
 
+    @_exclusive
     def _publish_diagnostics(self) -> None:
-        counters = dict(self.pipeline.stats)
+        now = time.monotonic()
+        counters: dict[str, object] = dict(self.pipeline.stats)
         counters.update({f"node_{k}": v for k, v in self.rejected.items()})
-        counters["keyframes_sent"] = sum(map(len, self.keyframes.values()))
-        counters["keyframes_unacked"] = sum(len(kfs) - self._first_unacked(seg) for seg, kfs in self.keyframes.items())
-        counters.update({f"link_{k}": v for k, v in self.link.items()})
-        counters["imu_sync_timeouts"] = self.imu_sync_timeouts
+        counters["keyframes_sent"] = self.outbox.sent()
+        counters["keyframes_unacked"] = self.outbox.unacked()
+        counters.update({f"link_{k}": v for k, v in self.outbox.counters.items()})
+        since_ack = self.outbox.since_ack_s(now)
+        counters["link_since_ack_s"] = "none" if since_ack is None else f"{since_ack:.1f}"
+        with self._sync_lock:
+            counters.update(self.sync.stats)
+            counters["scans_waiting_for_imu"] = self.sync.waiting_scans
+        counters["imu_sync_timeouts"] = counters["scans_without_imu"]  # the name of earlier versions
+        counters["lag_s"] = f"{self._lag_s:.2f}"  # seconds behind the sensor
         # 1 once the stream went idle and every pending keyframe was sent (a replay is done).
         counters["stream_flushed"] = int(self._flushed and self._last_scan_wall is not None)
+        problems = [k for k, bad in (("skipped input", self.rejected),
+                                     ("scans without IMU", counters["scans_without_imu"]),
+                                     ("behind the sensor", self._lag_s > self.params.sync.max_lag_s)) if bad]
         status = DiagnosticStatus(name=f"automerge_agent/{self.agent_id}", hardware_id=self.agent_id)
-        status.level = DiagnosticStatus.WARN if self.rejected else DiagnosticStatus.OK
-        status.message = "skipped input" if self.rejected else "ok"
+        status.level = DiagnosticStatus.WARN if problems else DiagnosticStatus.OK
+        status.message = ", ".join(problems) or "ok"
         status.values = [KeyValue(key=str(k), value=str(v)) for k, v in sorted(counters.items())]
         diag = DiagnosticArray()
         diag.header.stamp = self.get_clock().now().to_msg()

@@ -8,7 +8,6 @@ ROS message objects.
 from __future__ import annotations
 
 import math
-import re
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -17,6 +16,7 @@ from sensor_msgs.msg import Imu, PointCloud2, PointField
 
 from automerge_core.geometry import T_to_xyz_quat, xyz_quat_to_T
 from automerge_core.io.pointcloud import decode_pointcloud2, encode_pointcloud2
+from automerge_core.link import segment_ids
 from automerge_core.types import ImuSample, Keyframe, Scan
 from automerge_msgs.msg import SubmapDescriptor
 
@@ -33,15 +33,6 @@ __all__ = [
     "check_agent_id",
     "msg_to_keyframe",
 ]
-
-# The server answers an agent on /<agent_id>/automerge/correction and .../acks, so an
-# agent id must make a valid ROS topic name: tokens of [A-Za-z0-9_] not starting with a
-# digit, joined by single '/', short enough for the 247-character topic limit. Anything
-# else (dots, dashes, '//', unicode, 10 kB ids) made create_publisher raise inside the
-# server's timer and killed the node.
-_AGENT_ID_RE = re.compile(r"[A-Za-z_][A-Za-z0-9_]*(?:/[A-Za-z_][A-Za-z0-9_]*)*")
-MAX_AGENT_ID_CHARS = 200
-
 
 def stamp_to_ns(stamp: Time) -> int:
     return int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
@@ -135,12 +126,10 @@ def descriptor_fields(msg: SubmapDescriptor) -> dict:
 
 
 def check_agent_id(agent_id: str) -> str:
-    """``agent_id`` when it can name the agent's topics (/<agent_id>/automerge/...); else ValueError."""
-    if not isinstance(agent_id, str) or len(agent_id) > MAX_AGENT_ID_CHARS or not _AGENT_ID_RE.fullmatch(agent_id):
-        shown = agent_id[:40] + "..." if isinstance(agent_id, str) and len(agent_id) > 40 else agent_id
-        raise ValueError(f"agent id {shown!r} is not a valid ROS name (at most {MAX_AGENT_ID_CHARS} of "
-                         "[A-Za-z0-9_/], tokens not starting with a digit)")
-    return agent_id
+    """``agent_id`` when it can name the agent's topics (/<agent_id>/automerge/...); else ValueError
+    (automerge_core.link.segment_ids.InvalidIdError). The server answers an agent on those
+    topics: an id that makes no valid ROS name once made create_publisher raise inside its timer."""
+    return segment_ids.check_agent_id(agent_id, ros_name=True)
 
 
 def msg_to_keyframe(msg: SubmapDescriptor) -> Keyframe:

@@ -5,7 +5,8 @@ on topic names made relative, so the node's namespace remaps them:
 
     automerge_player --ros-args -r __ns:=/robot1 -p bag:=data/demo/seg_00 -p rate:=2.0
 
-publishes the bag's /points as /robot1/points. The node exits when the bag is done.
+publishes the bag's /points as /robot1/points. The node exits when the bag is done
+and every reliable reader has it. Parameters: automerge_core.node_config.PlayerNodeConfig.
 """
 
 from __future__ import annotations
@@ -21,8 +22,11 @@ from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.publisher import Publisher
 
+from automerge_core.errors import AutoMergeError
 from automerge_core.io.rosbag import iter_raw_messages, topic_types
+from automerge_core.node_config import PlayerNodeConfig
 from automerge_ros import qos
+from automerge_ros.params import declare_config, reject_unknown_parameters
 
 
 def _message_class(msgtype: str) -> type:
@@ -34,21 +38,13 @@ def _message_class(msgtype: str) -> type:
 class BagPlayer(Node):
     def __init__(self) -> None:
         super().__init__("automerge_player")
-        self.bag = Path(self.declare_parameter("bag", "").value)
-        self.rate = float(self.declare_parameter("rate", 1.0).value)  # 0: as fast as possible
-        topics = list(self.declare_parameter("topics", [""]).value)
-        self.topics = [t for t in topics if t] or None
-        self.start_delay_s = float(self.declare_parameter("start_delay_s", 0.5).value)
-        # Wait (up to this long) until every topic has a subscriber: volatile messages
-        # published before discovery completes are lost. 0: do not wait.
-        self.wait_for_subscribers_s = float(self.declare_parameter("wait_for_subscribers_s", 15.0).value)
-        # At the end, wait (up to this long) until every reliable reader acknowledged every
-        # message: a reader that needed repairs (Fast DDS re-sends after heartbeats, seconds
-        # apart) would otherwise lose the tail of the bag when the player exits.
-        self.drain_timeout_s = float(self.declare_parameter("drain_timeout_s", 60.0).value)
+        self.params: PlayerNodeConfig = declare_config(self, PlayerNodeConfig)
+        reject_unknown_parameters(self)
+        self.bag = Path(self.params.bag)
+        self.topics = list(self.params.topics) or None
         if not self.bag.is_dir():
             raise SystemExit(f"automerge_player: bag directory {str(self.bag)!r} not found (-p bag:=DIR)")
-        self._pubs: dict[str, Publisher] = {}
+        self._pubs: dict[str, Publisher | None] = {}
 
     def _publisher(self, topic: str, msgtype: str) -> Publisher | None:
         if topic not in self._pubs:
@@ -67,7 +63,7 @@ class BagPlayer(Node):
         types = topic_types(self.bag)
         pubs = [self._publisher(t, types[t]) for t in sorted(types) if self.topics is None or t in self.topics]
         pubs = [p for p in pubs if p is not None]
-        deadline = time.monotonic() + self.wait_for_subscribers_s
+        deadline = time.monotonic() + self.params.wait_for_subscribers_s
         while time.monotonic() < deadline and not all(p.get_subscription_count() > 0 for p in pubs):
             time.sleep(0.1)
         missing = [p.topic_name for p in pubs if p.get_subscription_count() == 0]
@@ -88,9 +84,10 @@ class BagPlayer(Node):
                 time.sleep(0.05)
 
     def play(self) -> int:
-        if self.wait_for_subscribers_s > 0:
+        if self.params.wait_for_subscribers_s > 0:
             self._wait_for_subscribers()
-        time.sleep(self.start_delay_s)  # let the matched readers settle
+        time.sleep(self.params.start_delay_s)  # let the matched readers settle
+        rate = self.params.rate
         t0_wall, t0_bag, count = None, None, 0
         for topic, msgtype, stamp_ns, raw in iter_raw_messages(self.bag, self.topics):
             if not rclpy.ok():
@@ -98,10 +95,10 @@ class BagPlayer(Node):
             pub = self._publisher(topic, msgtype)
             if pub is None:
                 continue
-            if self.rate > 0:
+            if rate > 0:
                 if t0_wall is None:
                     t0_wall, t0_bag = time.monotonic(), stamp_ns
-                due = t0_wall + (stamp_ns - t0_bag) * 1e-9 / self.rate
+                due = t0_wall + (stamp_ns - t0_bag) * 1e-9 / rate
                 delay = due - time.monotonic()
                 if delay > 0:
                     time.sleep(delay)
@@ -112,13 +109,18 @@ class BagPlayer(Node):
         return 0
 
     def _drain(self) -> None:
-        """Wait until every reliable reader has every message (best-effort readers do not ack)."""
-        deadline = time.monotonic() + self.drain_timeout_s
+        """Wait until every reliable reader has every message (best-effort readers do not ack),
+        as long as it is there: a slow reader (an agent behind its sensors) gets the whole bag."""
+        deadline = time.monotonic() + self.params.drain_timeout_s
         for pub in (p for p in self._pubs.values() if p is not None):
-            left = max(0.0, deadline - time.monotonic())
-            if not pub.wait_for_all_acked(Duration(nanoseconds=int(left * 1e9))):
-                self.get_logger().warn(f"{pub.topic_name}: not every reader acknowledged "
-                                       f"the bag within {self.drain_timeout_s:.0f} s")
+            while not pub.wait_for_all_acked(Duration(seconds=5)):
+                if pub.get_subscription_count() == 0:
+                    self.get_logger().warn(f"{pub.topic_name}: its reader left before acknowledging the bag")
+                    break
+                if time.monotonic() > deadline:
+                    self.get_logger().warn(f"{pub.topic_name}: not every reader acknowledged "
+                                           f"the bag within {self.params.drain_timeout_s:.0f} s")
+                    break
 
 
 def main(args: list[str] | None = None) -> int:
@@ -130,6 +132,9 @@ def main(args: list[str] | None = None) -> int:
         rc = node.play()
     except KeyboardInterrupt:
         rc = 130
+    except AutoMergeError as exc:  # a bad parameter: say so, no traceback
+        print(f"automerge_player: {exc}", file=sys.stderr)
+        rc = 1
     finally:
         if node is not None:
             node.destroy_node()

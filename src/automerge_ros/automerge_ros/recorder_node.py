@@ -32,20 +32,22 @@ from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
 
 from automerge_core.io.tum import write_tum
+from automerge_core.node_config import RecorderNodeConfig
 from automerge_msgs.msg import MergeStatus
 from automerge_msgs.srv import SaveResults
 from automerge_ros import qos
 from automerge_ros.conversions import pose_to_T, stamp_to_ns
+from automerge_ros.params import declare_config, reject_unknown_parameters
 
 
 class Recorder(Node):
     def __init__(self) -> None:
         super().__init__("automerge_recorder")
-        self.agents = [a for a in self.declare_parameter("agents", [""]).value if a]
-        self.out_dir = Path(self.declare_parameter("out_dir", "results/recorder").value)
-        self.expect_segments = int(self.declare_parameter("expect_segments", 1).value)
-        self.settle_s = float(self.declare_parameter("settle_s", 10.0).value)
-        self.timeout_s = float(self.declare_parameter("timeout_s", 600.0).value)
+        p: RecorderNodeConfig = declare_config(self, RecorderNodeConfig)
+        reject_unknown_parameters(self)
+        self.agents = list(p.agents)
+        self.out_dir = Path(p.out_dir)
+        self.expect_segments, self.settle_s, self.timeout_s = p.expect_segments, p.settle_s, p.timeout_s
         self.poses: dict[str, list[tuple[int, np.ndarray, str]]] = {a: [] for a in self.agents}
         self.flushed: dict[str, bool] = {a: False for a in self.agents}
         self.counters: dict[str, dict[str, str]] = {}

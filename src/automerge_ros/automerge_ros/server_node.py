@@ -34,9 +34,11 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from automerge_core.link.auth import load_keys, verify_tag
+from automerge_core.link.segment_ids import agent_of as _agent_of
 from automerge_core.errors import InputError
 from automerge_core.eval.report import write_outputs
 from automerge_core.offline.merge import build_outputs, cluster_map
+from automerge_core.node_config import ServerNodeConfig
 from automerge_core.server.merge_server import MergeServer, ServerConfig
 from automerge_msgs.msg import (
     AgentCorrection,
@@ -58,22 +60,17 @@ _DESCRIPTOR_OVERHEAD_B = 160
 _GEOMETRY_OVERHEAD_B = 200
 
 
-def _agent_of(segment: str) -> str:
-    """A segment's agent: its id up to '#' (checked on every descriptor)."""
-    return segment.split("#")[0]
-
-
 class ServerNode(Node):
     def __init__(self) -> None:
         super().__init__("automerge_server")
-        self.store_path = self.declare_parameter("store_path", "").value or None
-        self.out_dir = self.declare_parameter("out_dir", "results/server").value
-        self.update_period_s = float(self.declare_parameter("update_period_s", 2.0).value)
-        self.request_timeout_s = float(self.declare_parameter("geometry_request_timeout_s", 5.0).value)
-        self.map_frame_prefix = self.declare_parameter("map_frame_prefix", "automerge/map_").value
-        self.map_period_s = float(self.declare_parameter("map_period_s", 10.0).value)  # 0: never
+        self.params: ServerNodeConfig = declare_config(self, ServerNodeConfig)
         self.config: ServerConfig = declare_config(self, ServerConfig)
         reject_unknown_parameters(self)
+        p = self.params
+        self.store_path = p.store_path or None
+        self.out_dir = p.out_dir
+        self.request_timeout_s = p.geometry_request_timeout_s
+        self.map_frame_prefix = p.map_frame_prefix
         self.server = MergeServer(self.config, store_path=self.store_path)
         auth = self.config.auth
         self.keys = load_keys(auth.keys_file) if auth.require_hmac else None
@@ -85,9 +82,9 @@ class ServerNode(Node):
         self.create_subscription(SubmapDescriptor, "/automerge/descriptors", self._on_descriptor, qos.DESCRIPTORS)
         self.create_subscription(KeyframeGeometry, "/automerge/geometry", self._on_geometry, qos.GEOMETRY)
         self.create_service(SaveResults, "/automerge/save_results", self._on_save)
-        self.create_timer(self.update_period_s, self._on_timer)
-        if self.map_period_s > 0:
-            self.create_timer(self.map_period_s, self._publish_map)
+        self.create_timer(p.update_period_s, self._on_timer)
+        if p.map_period_s > 0:
+            self.create_timer(p.map_period_s, self._publish_map)
 
         self._correction_pubs: dict[str, Publisher | None] = {}
         self._ack_pubs: dict[str, Publisher | None] = {}
@@ -112,7 +109,7 @@ class ServerNode(Node):
             self._reject("malformed", f"from {msg.agent_id!r}: {exc}")
             return
         # A segment belongs to the agent named before its '#': nobody speaks for another robot.
-        if msg.agent_id != kf.segment_id.split("#")[0]:
+        if msg.agent_id != _agent_of(kf.segment_id):
             self._reject("agent_mismatch", f"agent {msg.agent_id!r} sent segment {kf.segment_id!r}")
             return
         if self.keys is not None:

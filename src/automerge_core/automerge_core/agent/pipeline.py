@@ -38,6 +38,9 @@ import numpy as np
 
 from automerge_core.errors import AutoMergeError, ConfigError
 from automerge_core.geometry import rot_z
+from automerge_core.link.segment_ids import segment_index as index_of_segment
+from automerge_core.link.segment_ids import segment_name
+from automerge_core.link.sync import SensorSync, SyncConfig
 from automerge_core.agent.odometry import GravityConfig, Odometry, OdometryConfig
 from automerge_core.agent.submap import (
     KeyframeConfig,
@@ -143,11 +146,6 @@ class AgentConfig:
             part.validate()
 
 
-def segment_name(agent_id: str, k: int) -> str:
-    """Name of an agent's k-th segment: agent_id, then agent_id#1, agent_id#2, ..."""
-    return agent_id if k == 0 else f"{agent_id}#{k}"
-
-
 class AgentPipeline:
     """Stateful agent pipeline of one robot (see the module docstring).
 
@@ -187,10 +185,7 @@ class AgentPipeline:
 
     def segment_index(self, segment_id: str) -> int | None:
         """k of ``segment_name(agent_id, k)``; None when the id is not one of this agent's."""
-        if segment_id == self.agent_id:
-            return 0
-        head, sep, k = segment_id.rpartition("#")
-        return int(k) if sep and head == self.agent_id and k.isdigit() else None
+        return index_of_segment(segment_id, self.agent_id)
 
     def reserve_segment_ids(self, segment_ids: Iterable[str]) -> None:
         """Never start a segment under these ids (held by the server from an earlier run)."""
@@ -250,6 +245,16 @@ class AgentPipeline:
                 self._builder = None
                 self.odometry.reset()
             return self._skip("internal_error", out)
+        return out
+
+    def feed(self, items: Iterable[Scan | ImuSample]) -> list[Keyframe]:
+        """Feed IMU samples and scans in the given order (what SensorSync releases)."""
+        out: list[Keyframe] = []
+        for item in items:
+            if isinstance(item, ImuSample):
+                self.add_imu(item)
+            else:
+                out += self.add_scan(item)
         return out
 
     def finish(self) -> list[Keyframe]:
@@ -437,19 +442,26 @@ def run_agent_on_scans(
     agent_id: str = "agent",
     *,
     pipeline: AgentPipeline | None = None,
+    sync: SyncConfig | None = None,
 ) -> list[Keyframe]:
-    """Feed scans (and IMU samples, merged in time order) through a pipeline; return all keyframes.
+    """Feed scans and IMU samples (in the order they were recorded) through a pipeline,
+    merged by :class:`~automerge_core.link.sync.SensorSync` in the stamp order the live
+    agent uses; return all keyframes.
 
     Pass ``pipeline`` to inspect its stats, store and poses afterwards.
     """
     pipe = pipeline if pipeline is not None else AgentPipeline(config, agent_id)
+    merger = SensorSync(sync or SyncConfig())
     out: list[Keyframe] = []
     for item in items:
         if isinstance(item, ImuSample):
-            pipe.add_imu(item)
+            merger.add_imu(item)
         else:
-            out += pipe.add_scan(item)
+            merger.add_scan(item)
+        out += pipe.feed(merger.pop())
+    out += pipe.feed(merger.flush())
     out += pipe.finish()
+    pipe.stats.update({f"sync_{k}": v for k, v in merger.stats.items()})
     return out
 
 
@@ -473,9 +485,10 @@ def run_agent_on_bag(
     bag_dir = Path(bag_dir)
     aid = agent_id if agent_id is not None else bag_dir.name
     pipe = pipeline if pipeline is not None else AgentPipeline(config, aid)
-    items: Iterable[Scan | ImuSample] = iter_sensor_data(bag_dir, points_topic=points_topic, imu_topic=imu_topic)
+    reader = iter_sensor_data(bag_dir, points_topic=points_topic, imu_topic=imu_topic)
+    items: Iterable[Scan | ImuSample] = reader
     if progress:
         from tqdm import tqdm
 
         items = tqdm(items, desc=f"agent {aid}", unit="msg")
-    return run_agent_on_scans(items, pipeline=pipe)
+    return run_agent_on_scans(items, pipeline=pipe, sync=SyncConfig(expect_imu=reader.imu_topic is not None))

@@ -12,7 +12,7 @@ from automerge_core.errors import ConfigError
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = (
         "The server reads the whole file (config/secure/server.yaml, auth.keys_file); give each robot "
-        "only its own entry (config/secure/agent.yaml, auth_keys_file). Written with mode 0600."
+        "only its own entry (config/secure/agent.yaml, auth.keys_file). Written with mode 0600."
     )
     parser.add_argument("agents", nargs="+", help="agent ids (the robots' namespaces)")
     parser.add_argument("--out", type=Path, required=True, help="keys file to write (YAML)")

@@ -32,7 +32,7 @@ import yaml
 
 from automerge_core.errors import ConfigError
 
-__all__ = ["AuthConfig", "load_keys", "write_keys", "descriptor_tag", "verify_tag", "MIN_KEY_BYTES"]
+__all__ = ["AuthConfig", "SigningConfig", "load_keys", "write_keys", "descriptor_tag", "verify_tag", "MIN_KEY_BYTES"]
 
 MIN_KEY_BYTES = 16
 _VERSION = b"automerge-descriptor-v1"
@@ -54,6 +54,21 @@ class AuthConfig:
     def validate(self) -> None:
         if self.require_hmac and not self.keys_file:
             raise ConfigError("auth.require_hmac needs auth.keys_file")
+
+
+@dataclass
+class SigningConfig:
+    """Descriptor signing on the agent (the server's side is AuthConfig).
+
+    keys_file: YAML file with ``keys: {agent_id: hex key}`` (a robot needs only its
+        own entry); every descriptor then carries an HMAC under this agent's key.
+        Empty: descriptors are not signed.
+    """
+
+    keys_file: str = ""
+
+    def validate(self) -> None:
+        pass
 
 
 def load_keys(path: str | Path) -> dict[str, bytes]:

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from automerge_core.agent.pipeline import AgentConfig, run_agent_on_bag
-from automerge_core.config import from_dict, unflatten, flatten
+from automerge_core.config import from_dict
 from automerge_core.errors import ConfigError
 from automerge_core.eval.report import MergeOutputs, write_outputs
 from automerge_core.geometry import transform_points
@@ -31,54 +31,39 @@ log = logging.getLogger(__name__)
 
 
 def load_merge_config(path: str | Path | None) -> tuple[AgentConfig, ServerConfig]:
-    """Agent and server configs from one YAML: sections `agent`/`server`, or the node names
-    `automerge_agent`/`automerge_server` of the ROS parameter files (with `ros__parameters`)."""
+    """Agent and server configs from one YAML: the ROS parameter files' sections
+    ``automerge_agent``/``automerge_server`` (config/agent.yaml, config/server.yaml, or
+    both in one file), or plain sections ``agent``/``server``. A node's own parameters
+    (queues, periods, files: automerge_core.node_config) are accepted and checked as the
+    node would check them, then left aside: an offline merge has no use for them."""
+    from automerge_core.config import read_parameter_file, split_parameters
+    from automerge_core.node_config import AgentNodeConfig, ServerNodeConfig
+
     if path is None:
         return AgentConfig(), ServerConfig()
-    import yaml
-
-    data = yaml.safe_load(Path(path).read_text()) or {}
-    if not isinstance(data, dict):
-        raise ConfigError(f"{path}: expected a mapping")
-    # ROS parameter files key nodes by name, "/**/" matching any namespace.
-    data = {k.removeprefix("/**/").lstrip("/"): v for k, v in data.items()}
-    unknown = set(data) - {"agent", "server", "automerge_agent", "automerge_server"}
+    sections = read_parameter_file(path)
+    unknown = set(sections) - {"agent", "server", "automerge_agent", "automerge_server"}
     if unknown:
-        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)}; expected agent and/or server")
+        raise ConfigError(f"{path}: unknown section(s) {sorted(unknown)}; expected automerge_agent and/or "
+                          "automerge_server (or agent and/or server)")
 
-    def section(*names: str) -> dict[str, Any]:
-        for n in names:
-            if n in data:
-                d = data[n] or {}
-                d = d.get("ros__parameters", d)
-                return unflatten(flatten(d))
-        return {}
+    def configs(names: tuple[str, str], core_cls: type, node_cls: type) -> Any:
+        params = next((sections[n] for n in names if n in sections), {})
+        core, node = split_parameters(params, core_cls, node_cls, where=f"{path}: {names[1]}")
+        from_dict(node_cls, node)  # checked like the node checks it
+        return from_dict(core_cls, core)
 
-    agent = section("agent", "automerge_agent")
-    server = section("server", "automerge_server")
-    # Node-level parameters (topics, store path, ...) are not part of the core configs.
-    for node_only in ("agent_id", "idle_flush_s", "warn_period_s"):
-        agent.pop(node_only, None)
-    for node_only in ("store_path", "out_dir", "update_period_s", "geometry_request_timeout_s", "map_frame_prefix"):
-        server.pop(node_only, None)
-    return from_dict(AgentConfig, agent), from_dict(ServerConfig, server)
+    return (configs(("agent", "automerge_agent"), AgentConfig, AgentNodeConfig),
+            configs(("server", "automerge_server"), ServerConfig, ServerNodeConfig))
 
 
 def serve_offline(server: MergeServer, keyframes: list[Keyframe], max_rounds: int = 10) -> MergeResult:
-    """Feed keyframes to the server and answer its geometry requests from their sub-maps."""
-    by_key = {(kf.segment_id, kf.index): kf for kf in keyframes}
-    for kf in keyframes:
-        server.add_keyframe(kf)
-    result = server.update()
-    for _ in range(max_rounds):
-        needed = server.needed_geometry()
-        if not needed:
-            break
-        for seg, idx in needed:
-            kf = by_key.get((seg, idx))
-            server.add_geometry(seg, idx, None if kf is None else kf.submap)
-        result = server.update()
-    return result
+    """Feed keyframes to the server and answer its geometry requests from their sub-maps
+    (automerge_core.server.serve.serve, one update after all keyframes)."""
+    from automerge_core.server.serve import serve
+
+    submaps = {(kf.segment_id, kf.index): kf.submap for kf in keyframes}
+    return serve(server, keyframes, lambda seg, idx: submaps.get((seg, idx)), max_rounds=max_rounds)
 
 
 def cluster_map(result: MergeResult, cluster: int, submap_of: Callable[[str, int], np.ndarray | None],

@@ -1,0 +1,166 @@
+"""The ROS nodes' own parameters: what the core pipelines do not need (queues, QoS
+choices, periods, files), one dataclass per node.
+
+They live here, not in automerge_ros, so that one definition serves the node (which
+declares every field as a ROS parameter, as it does the core configs) and
+``automerge merge --config`` (which reads a node's parameter file without ROS and
+must accept, and check, every key the node accepts). A node's parameters are its
+core config's fields plus these; the names do not overlap
+(:func:`automerge_core.config.split_parameters` routes each key to its class).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from automerge_core.config import from_dict, read_parameter_file, split_parameters
+from automerge_core.errors import ConfigError
+from automerge_core.link.auth import SigningConfig
+from automerge_core.link.outbox import OutboxConfig
+from automerge_core.link.sync import SyncConfig
+
+__all__ = ["AgentNodeConfig", "ServerNodeConfig", "PlayerNodeConfig", "RecorderNodeConfig", "NODES",
+           "load_node_parameters"]
+
+
+@dataclass
+class AgentNodeConfig:
+    """Node-level parameters of ``automerge_agent`` (the pipeline's are AgentConfig's).
+
+    agent_id: the robot's id, which names its segments and topics; empty: the node's
+        namespace with '/' turned into '_' ("agent" in the root namespace).
+    sensors_reliable: read scans and IMU reliably (a bag player: a slow agent then
+        throttles the player and loses nothing, so its keyframes equal `automerge
+        merge`'s); false for live drivers, which publish best effort.
+    points_queue_depth: best-effort scan queue [messages] (a momentarily slow agent
+        catches up instead of losing scans).
+    imu_queue_depth: best-effort IMU queue [messages] (200 Hz for 5 s).
+    idle_flush_s: wall time [s] without a scan after which the pending sub-maps are
+        sent (the stream paused: a bag ended, a driver died); the segment stays open.
+    warn_period_s: at most one warning per reason per this many seconds.
+    sync: merging of the scan and IMU streams (automerge_core.link.sync).
+    outbox: re-sending of unacknowledged keyframes (automerge_core.link.outbox).
+    auth: signing of the descriptors (secure profile, automerge_core.link.auth).
+    """
+
+    agent_id: str = ""
+    sensors_reliable: bool = False
+    points_queue_depth: int = 50
+    imu_queue_depth: int = 1000
+    idle_flush_s: float = 3.0
+    warn_period_s: float = 5.0
+    sync: SyncConfig = field(default_factory=SyncConfig)
+    outbox: OutboxConfig = field(default_factory=OutboxConfig)
+    auth: SigningConfig = field(default_factory=SigningConfig)
+
+    def validate(self) -> None:
+        if self.points_queue_depth < 1 or self.imu_queue_depth < 1:
+            raise ConfigError("points_queue_depth and imu_queue_depth must be >= 1")
+        if self.idle_flush_s <= 0 or self.warn_period_s < 0:
+            raise ConfigError("idle_flush_s > 0 and warn_period_s >= 0 required")
+        self.sync.validate()
+        self.outbox.validate()
+
+
+@dataclass
+class ServerNodeConfig:
+    """Node-level parameters of ``automerge_server`` (the server's are ServerConfig's).
+
+    store_path: SQLite file of the keyframe store; empty: in memory (a restart
+        loses everything).
+    out_dir: where /automerge/save_results writes the offline outputs by default.
+    update_period_s: period [s] of the server's updates (corrections, status, acks).
+    geometry_request_timeout_s: a geometry request unanswered this long [s] is sent again.
+    map_frame_prefix: a cluster's map frame is this plus its anchor segment's id.
+    map_period_s: period [s] of /automerge/merged_map (only while subscribed); 0: never.
+    """
+
+    store_path: str = ""
+    out_dir: str = "results/server"
+    update_period_s: float = 2.0
+    geometry_request_timeout_s: float = 5.0
+    map_frame_prefix: str = "automerge/map_"
+    map_period_s: float = 10.0
+
+    def validate(self) -> None:
+        if self.update_period_s <= 0 or self.geometry_request_timeout_s <= 0 or self.map_period_s < 0:
+            raise ConfigError("update_period_s > 0, geometry_request_timeout_s > 0 and map_period_s >= 0 required")
+
+
+@dataclass
+class PlayerNodeConfig:
+    """Parameters of ``automerge_player`` (a bag into ROS topics).
+
+    bag: the rosbag2 directory to play.
+    rate: playback rate (1.0 real time); 0: as fast as the readers take it.
+    topics: topics to play; empty: all.
+    start_delay_s: wait [s] after discovery before the first message.
+    wait_for_subscribers_s: wait up to this long [s] until every topic has a reader
+        (volatile messages published before discovery completes are lost); 0: do not wait.
+    drain_timeout_s: at the end, wait until every reliable reader has acknowledged every
+        message, as long as the reader is there (a process that died unmatches within
+        the DDS lease, about 20 s), at most this long [s]. A slow reader is waited for:
+        the tail of the bag is never dropped for being late.
+    """
+
+    bag: str = ""
+    rate: float = 1.0
+    topics: list[str] = field(default_factory=list)
+    start_delay_s: float = 0.5
+    wait_for_subscribers_s: float = 15.0
+    drain_timeout_s: float = 900.0
+
+    def validate(self) -> None:
+        if self.rate < 0 or self.start_delay_s < 0 or self.wait_for_subscribers_s < 0 or self.drain_timeout_s <= 0:
+            raise ConfigError("rate, start_delay_s, wait_for_subscribers_s >= 0 and drain_timeout_s > 0 required")
+
+
+@dataclass
+class RecorderNodeConfig:
+    """Parameters of ``automerge_recorder`` (global poses and the server's results to files).
+
+    agents: the robots whose global poses and paths are recorded.
+    out_dir: where everything is written.
+    expect_segments: the run is complete once the server holds this many segments...
+    settle_s: ...and nothing changed for this long [s]; then the results are saved.
+    timeout_s: save and stop after this long [s] in any case.
+    """
+
+    agents: list[str] = field(default_factory=list)
+    out_dir: str = "results/recorder"
+    expect_segments: int = 1
+    settle_s: float = 10.0
+    timeout_s: float = 600.0
+
+    def validate(self) -> None:
+        if self.expect_segments < 0 or self.settle_s < 0 or self.timeout_s <= 0:
+            raise ConfigError("expect_segments >= 0, settle_s >= 0 and timeout_s > 0 required")
+
+
+# node name -> (core config class path, node config class); the core classes load lazily
+NODES: dict[str, tuple[str, type]] = {
+    "automerge_agent": ("automerge_core.agent.pipeline:AgentConfig", AgentNodeConfig),
+    "automerge_server": ("automerge_core.server.merge_server:ServerConfig", ServerNodeConfig),
+}
+
+
+def _core_class(node: str) -> type:
+    import importlib
+
+    module, name = NODES[node][0].split(":")
+    return getattr(importlib.import_module(module), name)
+
+
+def load_node_parameters(path: str | Path, node: str) -> tuple[Any, Any]:
+    """(core config, node config) of ``node`` ("automerge_agent" or "automerge_server")
+    from a ROS parameter file: every key must belong to one of the two (ConfigError
+    naming it otherwise), exactly what the node itself would accept. A file without
+    that node's section gives both defaults."""
+    if node not in NODES:
+        raise ConfigError(f"no node {node!r}; known: {', '.join(NODES)}")
+    core_cls, node_cls = _core_class(node), NODES[node][1]
+    params = read_parameter_file(path).get(node, {})
+    core, own = split_parameters(params, core_cls, node_cls, where=f"{path}: {node}")
+    return from_dict(core_cls, core), from_dict(node_cls, own)
