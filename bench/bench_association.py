@@ -82,7 +82,8 @@ def main() -> int:
     for n in [int(x) for x in args.sizes.split(",")]:
         row = run(n, args.new, args.segment_keyframes, args.dim)
         rows.append(row)
-        print(f"reference {row['reference_keyframes']:6d} keyframes: {row['seconds']:.2f} s wall, {row['cpu_seconds']:.2f} s CPU (all threads)  "
+        print(f"reference {row['reference_keyframes']:6d} keyframes: {row['seconds']:.2f} s wall, "
+              f"{row['cpu_seconds']:.2f} s CPU (all threads)  "
               f"hypotheses with the new segment: {row['hypotheses_with_new']}")
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

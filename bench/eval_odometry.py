@@ -110,7 +110,8 @@ def main() -> int:
     gt = load_ground_truth(args.work)
     names = args.segments.split(",") if args.segments else sorted(gt.segments)
     total: dict[str, list[np.ndarray]] = {}
-    print(f"{'segment':>10} {'scans':>6} {'tilt med':>9} {'p90':>6} {'50m rot':>8} {'tilt':>6} {'p90':>6} {'dz m':>6} {'drift %':>8} {'ATE m':>6} {'ATE z':>6}")
+    print(f"{'segment':>10} {'scans':>6} {'tilt med':>9} {'p90':>6} {'50m rot':>8} {'tilt':>6} {'p90':>6} "
+          f"{'dz m':>6} {'drift %':>8} {'ATE m':>6} {'ATE z':>6}")
     for name in names:
         st, T_gt = gt.poses(name)
         odo = Odometry(cfg.odometry, cfg.gravity)

@@ -1,4 +1,4 @@
-"""Shared fixtures: the repository root and a private ROS_DOMAIN_ID per test."""
+"""Shared fixtures: the repository root, a private ROS_DOMAIN_ID per test, the KITTI sample."""
 
 from __future__ import annotations
 
@@ -9,6 +9,9 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
+# The real KITTI sample (kitti_mini: sequences 00-10, <seq>/velodyne/*.bin, calib.txt, poses.txt)
+# is not part of the repository: AUTOMERGE_KITTI_MINI names it, else ../shared/data/kitti_mini.
+KITTI_MINI_DEFAULT = ROOT.parent / "shared" / "data" / "kitti_mini"
 
 
 @pytest.fixture(scope="session")
@@ -41,3 +44,25 @@ def tiny_dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sim") / "tiny_seed0"
     generate_dataset(out, "tiny", 0, progress=False)
     return out
+
+
+def _is_ci() -> bool:
+    return os.environ.get("CI", "").strip().lower() in ("true", "1", "yes")
+
+
+@pytest.fixture(scope="session")
+def kitti_mini() -> Path:
+    """The KITTI sample's root folder, for the tests that read real scans.
+
+    Missing, the test is skipped, except under CI=true (or when AUTOMERGE_KITTI_MINI names
+    a folder that lacks it), where a missing sample must not pass unnoticed: it fails.
+    """
+    env = os.environ.get("AUTOMERGE_KITTI_MINI")
+    root = Path(env).expanduser() if env else KITTI_MINI_DEFAULT
+    if (root / "00" / "velodyne").is_dir():
+        return root
+    message = (f"KITTI mini data not found at {root} (no 00/velodyne/): set AUTOMERGE_KITTI_MINI "
+               f"to the folder of the KITTI sample, e.g. AUTOMERGE_KITTI_MINI=../shared/data/kitti_mini")
+    if _is_ci() or env:
+        pytest.fail(message + (" (CI=true: the sample is required)" if _is_ci() else ""))
+    pytest.skip(message)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -22,18 +21,11 @@ from automerge_core.agent.odometry import (
 )
 from automerge_core.types import ImuSample, Scan
 
-KITTI_MINI = Path(
-    os.environ.get(
-        "AUTOMERGE_KITTI_MINI", Path(__file__).resolve().parents[3].parent / "shared/data/kitti_mini"
-    )
-)
-
 
 @pytest.fixture(scope="module")
-def kitti00():
-    if not (KITTI_MINI / "00" / "velodyne").is_dir():
-        pytest.fail(f"KITTI mini data not found at {KITTI_MINI} (set AUTOMERGE_KITTI_MINI)")
-    return read_kitti_sequence(KITTI_MINI / "00")
+def kitti00(kitti_mini: Path):
+    """Sequence 00 of the KITTI sample (test/conftest.py: skipped where it is absent, failed under CI=true)."""
+    return read_kitti_sequence(kitti_mini / "00")
 
 
 def test_kitti00_translation_error_under_2_percent(kitti00):

@@ -1,12 +1,10 @@
-"""KITTI reader/writer: real scans from ../shared/data/kitti_mini and round trips through tmp_path."""
+"""KITTI reader/writer: real scans from the KITTI sample (fixture kitti_mini) and round trips through tmp_path."""
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from automerge_core.io.kitti import (
     read_kitti_calib_Tr,
@@ -15,22 +13,8 @@ from automerge_core.io.kitti import (
     write_kitti_sequence,
 )
 
-# ../shared/data/kitti_mini next to the project root, unless AUTOMERGE_KITTI_MINI says otherwise
-KITTI_MINI = Path(
-    os.environ.get(
-        "AUTOMERGE_KITTI_MINI", Path(__file__).resolve().parents[3].parent / "shared/data/kitti_mini"
-    )
-)
-
-
-def _require_kitti() -> Path:
-    if not (KITTI_MINI / "00" / "velodyne").is_dir():
-        pytest.fail(f"KITTI mini data not found at {KITTI_MINI} (set AUTOMERGE_KITTI_MINI)")
-    return KITTI_MINI
-
-
-def test_read_sequence_00_scans_poses_stamps():
-    root = _require_kitti()
+def test_read_sequence_00_scans_poses_stamps(kitti_mini: Path):
+    root = kitti_mini
     frames = read_kitti_sequence(root / "00")
     assert len(frames) == 10
     scan0, T0 = frames[0]
@@ -51,16 +35,16 @@ def test_read_sequence_00_scans_poses_stamps():
         np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-5)
 
 
-def test_lidar_pose_is_conjugated_camera_pose():
-    root = _require_kitti()
+def test_lidar_pose_is_conjugated_camera_pose(kitti_mini: Path):
+    root = kitti_mini
     Tr = read_kitti_calib_Tr(root / "00" / "calib.txt")
     P = read_kitti_poses(root / "00" / "poses.txt")
     frames = read_kitti_sequence(root / "00")
     np.testing.assert_allclose(frames[5][1], np.linalg.inv(Tr) @ P[5] @ Tr, atol=1e-9)
 
 
-def test_sparse_sequence_uses_frame_numbers():
-    root = _require_kitti()
+def test_sparse_sequence_uses_frame_numbers(kitti_mini: Path):
+    root = kitti_mini
     frames = read_kitti_sequence(root / "01")
     assert len(frames) == 2
     Tr = read_kitti_calib_Tr(root / "01" / "calib.txt")
@@ -68,8 +52,8 @@ def test_sparse_sequence_uses_frame_numbers():
     np.testing.assert_allclose(frames[1][1], np.linalg.inv(Tr) @ P[9] @ Tr, atol=1e-9)
 
 
-def test_missing_tr_gives_no_poses():
-    root = _require_kitti()
+def test_missing_tr_gives_no_poses(kitti_mini: Path):
+    root = kitti_mini
     frames = read_kitti_sequence(root / "03")  # no calib.txt
     assert len(frames) == 2
     assert all(T is None for _, T in frames)

@@ -67,7 +67,7 @@ def test_bags_read_back_with_jazzy_typestore(tiny):
         duration_s = (info["end_stamp_ns"] - info["start_stamp_ns"]) / 1e9
         assert counts["/imu"] >= 100 * duration_s
         conns = [c for c in reader.connections if c.topic == "/points"]
-        for k, (conn, log_ns, raw) in enumerate(reader.messages(connections=conns)):
+        for k, (conn, _log_ns, raw) in enumerate(reader.messages(connections=conns)):
             msg = ts.deserialize_cdr(raw, conn.msgtype)
             if k == 0:
                 assert msg.header.frame_id == "lidar"

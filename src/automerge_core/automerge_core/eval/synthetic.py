@@ -43,8 +43,7 @@ class SyntheticWorld:
             per = 2 * (sx + sy)
             s = np.arange(0, per, point_spacing_m)
             z = np.arange(0.25, h, point_spacing_m)
-            S, Z = np.meshgrid(s, z)
-            S, Z = S.ravel(), Z.ravel()
+            S, Z = (g.ravel() for g in np.meshgrid(s, z))
             x = np.where(S < sx, S, np.where(S < sx + sy, sx, np.where(S < 2 * sx + sy, 2 * sx + sy - S, 0)))
             y = np.where(S < sx, 0, np.where(S < sx + sy, S - sx, np.where(S < 2 * sx + sy, sy, per - S)))
             xy = (np.stack([x - sx / 2, y - sy / 2], 1) @ R.T) + c
@@ -136,7 +135,7 @@ def make_segment(world: SyntheticWorld, name: str, path: np.ndarray, rng: np.ran
     odometry poses drift from the truth.
     """
     n = len(path)
-    T_world_kf = np.array([make_T(rot_z(h), [x, y, 1.8]) for x, y, h in path])
+    T_world_kf = np.array([make_T(rot_z(h), np.array([x, y, 1.8])) for x, y, h in path])
     T_world_odom = T_world_kf[0].copy()  # odometry starts at identity on the first keyframe
     T_odom_true = inv_T(T_world_odom)[None] @ T_world_kf
     # odometry with drift: integrate relative motions with a heading error

@@ -19,7 +19,7 @@ first point of the sweep:
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -83,7 +83,7 @@ class DecodedCloud:
 
 def _structured_dtype(fields: list[Any], point_step: int, big_endian: bool) -> np.dtype:
     names, formats, offsets = [], [], []
-    order = ">" if big_endian else "<"
+    order: Literal[">", "<"] = ">" if big_endian else "<"
     for f in fields:
         if f.datatype not in DATATYPES:
             raise InputError(f"field {f.name!r} has unknown datatype {f.datatype}")

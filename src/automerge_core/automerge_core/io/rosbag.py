@@ -7,7 +7,7 @@ directly. Writing serves the simulator (sqlite3 by default, MCAP on request).
 from __future__ import annotations
 
 import logging
-from collections.abc import Iterator
+from collections.abc import Generator, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -221,7 +221,7 @@ class SensorDataIterator:
         conns = [c for c in reader.connections if c.topic in (points_topic, imu_topic)]
         self._gen = self._generate(conns)
 
-    def _generate(self, conns: list[Any]) -> Iterator[Scan | ImuSample]:
+    def _generate(self, conns: list[Any]) -> Generator[Scan | ImuSample, None, None]:
         ts = typestore()
         try:
             for conn, _, raw in self._reader.messages(connections=conns):

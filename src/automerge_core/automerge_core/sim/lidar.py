@@ -10,6 +10,7 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -108,10 +109,10 @@ class RayCaster:
         self.col_times = np.arange(model.columns) / model.columns * model.period_s
         self.ring = np.broadcast_to(np.arange(len(el), dtype=np.uint16)[None], (model.columns, len(el)))
         self._reach = int(math.ceil(model.max_range_m / world.config.tile_m))
-        self._cache: OrderedDict[tuple[int, int], tuple[object, np.ndarray]] = OrderedDict()
+        self._cache: OrderedDict[tuple[int, int], tuple[Any, np.ndarray]] = OrderedDict()
         self._cache_size = cache_regions
 
-    def _scene(self, xy: np.ndarray) -> tuple[object, np.ndarray]:
+    def _scene(self, xy: np.ndarray) -> tuple[Any, np.ndarray]:
         key = self.world.tile_of(xy)
         if key in self._cache:
             self._cache.move_to_end(key)
@@ -147,8 +148,7 @@ class RayCaster:
         d_world = np.matmul(self._dirs32, R.transpose(0, 2, 1))  # (C, B, 3)
         rays[:, :, 3:] = d_world
         rays[:, :, :3] = T_world_lidar_cols[:, None, :3, 3]
-        rays = rays.reshape(-1, 6)
-        ans = scene.cast_rays(o3d.core.Tensor(rays))
+        ans = scene.cast_rays(o3d.core.Tensor(rays.reshape(-1, 6)))
         t_hit = ans["t_hit"].numpy()
         prim = ans["primitive_ids"].numpy()
         normals = ans["primitive_normals"].numpy()

@@ -36,7 +36,7 @@ def plot_world(scenario, path: str | Path, overlaps: list[dict] | None = None) -
     road_lw = max(0.5, 2 * rh * 11 * 72 / max(span_m, 1.0) * 0.8)
     for pl in world.graph.polylines:
         ax.plot(pl[:, 0], pl[:, 1], color="0.88", lw=road_lw, solid_capstyle="round", zorder=0)
-    polys = {m: [] for m in ("building", "wall", "car")}
+    polys: dict[str, list[np.ndarray]] = {m: [] for m in ("building", "wall", "car")}
     for o in world.objects:
         if o.kind == "box" and o.material in polys:
             polys[o.material].append(_box_outline(o))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -136,7 +137,7 @@ class World:
     objects: list[Primitive]
     extent: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
     _tile_objects: dict[tuple[int, int], list[int]] = field(default_factory=dict, repr=False)
-    _road_tree: object = field(default=None, repr=False)
+    _road_tree: Any = field(default=None, repr=False)  # scipy cKDTree of the street centrelines
 
     def tile_of(self, xy: np.ndarray) -> tuple[int, int]:
         t = self.config.tile_m
@@ -240,7 +241,7 @@ def _connected(n: int, edges: list[tuple[int, int]]) -> bool:
 
 def _frontage(cfg: CityConfig, rng: np.random.Generator, length: float) -> list[tuple]:
     """One street side's objects in (along, lateral, ...) coordinates of the street."""
-    out = []
+    out: list[tuple] = []
     rh, sw = cfg.road_half_width_m, cfg.sidewalk_m
     s = rng.uniform(0, 6)
     while s < length:
@@ -294,7 +295,7 @@ def _place_objects(cfg: CityConfig, graph: StreetGraph, terrain: Terrain,
         trng = np.random.default_rng(rng.integers(1 << 31))
         templates = [_frontage(cfg, trng, 400.0) for _ in range(cfg.aliasing_templates)]
     objects: list[Primitive] = []
-    for e, pl in enumerate(graph.polylines):
+    for pl in graph.polylines:
         seg = np.diff(pl, axis=0)
         seglen = np.linalg.norm(seg, axis=1)
         cum = np.concatenate([[0.0], np.cumsum(seglen)])
