@@ -230,6 +230,7 @@ def summarize_store(store: Path, config_dir: Path, tmp: Path) -> dict:
     """The final state of an online run: its server store, copied and reopened (the cached
     registrations make this a replay, not a recomputation)."""
     from automerge_core.offline.merge import load_merge_config
+    from automerge_core.server.loop import serve
     from automerge_core.server.merge_server import MergeServer
 
     tmp.mkdir(parents=True, exist_ok=True)
@@ -240,11 +241,8 @@ def summarize_store(store: Path, config_dir: Path, tmp: Path) -> dict:
             shutil.copy(src, str(copy) + suffix)
     _, cfg = load_merge_config(config_dir / "server.yaml")
     srv = MergeServer(cfg, store_path=copy)
-    r = srv.update()
-    for _ in range(3):  # geometry still missing at the end cannot be fetched any more: note it
-        if not srv.needed_geometry():
-            break
-        r = srv.update()
+    # geometry still missing at the end cannot be fetched any more: note it
+    r = serve(srv, [], None, max_rounds=3)
     stored = [(kf.segment_id, kf.index, kf.stamp_ns) for kf in srv.store.keyframes()]
     out = _from_result(r, srv, stored)
     out["pending_geometry"] = len(srv.needed_geometry())
@@ -259,6 +257,7 @@ def replay_uninterrupted(store: Path, config_dir: Path, update_every: int = 10) 
     for answered from that store. Isolates the server's restarts from the agents'
     run-to-run variance (online odometry and descriptors differ between runs)."""
     from automerge_core.offline.merge import load_merge_config
+    from automerge_core.server.loop import serve
     from automerge_core.server.merge_server import MergeServer
     from automerge_core.server.store import KeyframeStore
 
@@ -268,24 +267,13 @@ def replay_uninterrupted(store: Path, config_dir: Path, update_every: int = 10) 
     srv = MergeServer(cfg)
     missing = set()
 
-    def answer() -> None:
-        for seg, idx in srv.needed_geometry():
-            pts = src.get_geometry(seg, idx)
-            if pts is None:
-                missing.add((seg, idx))
-            srv.add_geometry(seg, idx, pts)
+    def stored(seg: str, idx: int) -> np.ndarray | None:
+        pts = src.get_geometry(seg, idx)
+        if pts is None:
+            missing.add((seg, idx))
+        return pts
 
-    for k, kf in enumerate(keyframes):
-        srv.add_keyframe(kf)
-        if k % update_every == update_every - 1:
-            srv.update()
-            answer()
-    r = srv.update()
-    for _ in range(10):
-        if not srv.needed_geometry():
-            break
-        answer()
-        r = srv.update()
+    r = serve(srv, keyframes, stored, update_every=update_every)
     out = _from_result(r, srv, [(kf.segment_id, kf.index, kf.stamp_ns) for kf in keyframes])
     out["pending_geometry"] = len(srv.needed_geometry())
     out["geometry_not_in_store"] = len(missing)
@@ -577,9 +565,11 @@ def main(argv: list[str] | None = None) -> int:
     print("\n== kills ==")
     for name, info in meta.items():
         if "kills" in info:
-            print(f"  {name}: {len(info['kills'])} kill(s) {[(k['t_s'], k['stored_keyframes']) for k in info['kills']]}"
+            kills = [(k['t_s'], k['stored_keyframes']) for k in info['kills']]
+            print(f"  {name}: {len(info['kills'])} kill(s) {kills}"
                   f" (t [s], keyframes stored at the kill); server starts {info['server_starts']}; "
-                  f"died on its own {info['server_died_on_its_own']}; run error {info['error']}; wall {info['wall_s']} s")
+                  f"died on its own {info['server_died_on_its_own']}; run error {info['error']}; "
+                  f"wall {info['wall_s']} s")
     k = runs["killed"]["stats"]
     print(f"  killed run's server counters: accepted {k.get('accepted')}, duplicates "
           f"{k.get('duplicates', k.get('rejected_duplicate'))}, rejected "

@@ -9,11 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import automerge_core.server.merge_server as server_mod
-from automerge_core.config import load_yaml
+import automerge_core.server.verify as verify_mod
 from automerge_core.eval.report import CLOSURE_COLUMNS
 from automerge_core.eval.synthetic import continue_walk, follow_path, make_segment, random_walk
 from automerge_core.geometry import make_T
+from automerge_core.node_config import load_node_parameters
+from automerge_core.server.backend import PoseGraphBackend
 from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
 
 from automerge_core.testing.server_synth import placement_error_m, scenario, world
@@ -177,24 +178,30 @@ def test_bad_input_is_rejected_and_counted():
     assert r.clusters == [["A"], ["A#1"]] and r.stats["rejected_bad_geometry"] == 1
 
 
+def _patch_verification(monkeypatch, applies, change) -> None:
+    """Verifier.verify, with ``change(verification)`` where ``applies(hypothesis)``."""
+    real = verify_mod.Verifier.verify
+
+    def patched(self, h):
+        c = real(self, h)
+        if c.verification is not None and applies(h):
+            c = dataclasses.replace(c, verification=change(c.verification))
+        return c
+
+    monkeypatch.setattr(verify_mod.Verifier, "verify", patched)
+
+
 def _corrupt_registration(monkeypatch, pair: tuple[str, str]) -> None:
     """The registration of ``pair``'s overlaps passes with a transform 10 m off."""
-    real = server_mod.MergeServer._verify
-
-    def corrupted(self, h):
-        reg, T_rough, pairs = real(self, h)
-        if reg is not None and (h.seg_a, h.seg_b) == pair:
-            reg = dict(reg, T_a_b=(make_T(None, [10.0, 0.0, 0.0]) @ np.asarray(reg["T_a_b"])).tolist())
-        return reg, T_rough, pairs
-
-    monkeypatch.setattr(server_mod.MergeServer, "_verify", corrupted)
+    _patch_verification(monkeypatch, lambda h: (h.seg_a, h.seg_b) == pair,
+                        lambda v: dataclasses.replace(v, T_a_b=make_T(None, [10.0, 0.0, 0.0]) @ v.T_a_b))
 
 
 def _spy_on_graphs(monkeypatch, fixed_seen: list | None = None, groups_seen: list | None = None) -> list[list]:
     """The closure factors of every pose-graph solve, in call order (and the fixed
     segments of each into ``fixed_seen``, its rigid groups' segments into ``groups_seen``)."""
     seen: list[list] = []
-    real = server_mod.PoseGraphBackend.solve
+    real = PoseGraphBackend.solve
 
     def spy(self, anchor, odom, closures, init, fixed=None, groups=None, init_T_map_group=None):
         seen.append(list(closures))
@@ -204,7 +211,7 @@ def _spy_on_graphs(monkeypatch, fixed_seen: list | None = None, groups_seen: lis
             groups_seen.append({g: sorted(m) for g, m in (groups or {}).items()})
         return real(self, anchor, odom, closures, init, fixed, groups, init_T_map_group)
 
-    monkeypatch.setattr(server_mod.PoseGraphBackend, "solve", spy)
+    monkeypatch.setattr(PoseGraphBackend, "solve", spy)
     return seen
 
 
@@ -359,15 +366,8 @@ def test_frozen_segments_stay_frozen_as_one_rigid_group_when_the_anchor_changes(
         np.testing.assert_array_equal(r.poses[s], poses[s])
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
     # A's overlaps now fail: A leaves, and B's frame (B frozen in A's) is B's own again
-    real = server_mod.MergeServer._verify
-
-    def reject_a(self, h):
-        reg, T_rough, pairs = real(self, h)
-        if reg is not None and "A" in (h.seg_a, h.seg_b):
-            reg = dict(reg, accepted=False, reason="rejected by the test")
-        return reg, T_rough, pairs
-
-    monkeypatch.setattr(server_mod.MergeServer, "_verify", reject_a)
+    _patch_verification(monkeypatch, lambda h: "A" in (h.seg_a, h.seg_b),
+                        lambda v: dataclasses.replace(v, accepted=False, reason="rejected by the test"))
     r = srv.update()
     assert r.clusters == [["A"], ["B", "C"]] and fixed_seen[-1] == ["B", "C"]
     np.testing.assert_allclose(r.T_map_odom["B"], np.eye(4), atol=1e-9)
@@ -429,7 +429,7 @@ def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_th
 
 
 def test_config_file_mirrors_the_defaults():
-    cfg = load_yaml(ServerConfig, ROOT / "config" / "server.yaml")
+    cfg, _ = load_node_parameters(ROOT / "config" / "server.yaml", "automerge_server")  # less the node's own
     assert cfg == ServerConfig()
 
 
@@ -442,7 +442,7 @@ def test_overlaps_beyond_max_verified_per_segment_are_left_unverified_then_forgo
     segs, ref = offline
     weakest = min(ref.weights, key=ref.weights.get)
     icp_pairs: list = []
-    real_icp = server_mod.icp_point_to_plane
+    real_icp = verify_mod.icp_point_to_plane
 
     def counting_icp(src, dst, T0, cfg):
         icp_pairs.append(1)
@@ -451,7 +451,7 @@ def test_overlaps_beyond_max_verified_per_segment_are_left_unverified_then_forgo
     def listed(r):
         return [(o.seg_a, o.seg_b, o.direction, o.status) for o in r.overlaps]
 
-    monkeypatch.setattr(server_mod, "icp_point_to_plane", counting_icp)
+    monkeypatch.setattr(verify_mod, "icp_point_to_plane", counting_icp)
     config = ServerConfig(max_verified_overlaps_per_segment=1)
     srv = MergeServer(config)
     # the last keyframe comes after one update: the weakest's pair still grows, so it is held

@@ -69,6 +69,7 @@ def child_main(stream_file: str, submaps_file: str, store_path: str, out_file: s
     eager: update also while the re-sent keyframes are being rejected as duplicates (a
     restarted node's timer does), instead of only where the uninterrupted run did.
     """
+    from automerge_core.server.loop import serve
     from automerge_core.server.merge_server import MergeServer, ServerConfig
 
     stream = pickle.loads(Path(stream_file).read_bytes())
@@ -76,26 +77,13 @@ def child_main(stream_file: str, submaps_file: str, store_path: str, out_file: s
     srv = MergeServer(ServerConfig(), store_path=store_path)
     print("up", flush=True)
 
-    def answer() -> None:
-        for seg, idx in srv.needed_geometry():
-            srv.add_geometry(seg, idx, submaps[(seg, idx)])
-
-    for k, kf in enumerate(stream):
-        fresh = srv.add_keyframe(kf)
-        print(f"kf {k}", flush=True)
-        if fresh:
+    def report(event: str, k: int, accepted: bool) -> None:
+        print(f"{event} {k}", flush=True)
+        if event == "kf" and accepted:
             time.sleep(PACE_S)
-        if (fresh or eager) and k % UPDATE_EVERY == UPDATE_EVERY - 1:
-            print(f"update {k}", flush=True)
-            srv.update()
-            answer()
-            print(f"updated {k}", flush=True)
-    r = srv.update()
-    for _ in range(10):
-        if not srv.needed_geometry():
-            break
-        answer()
-        r = srv.update()
+
+    r = serve(srv, stream, lambda seg, idx: submaps[(seg, idx)], update_every=UPDATE_EVERY,
+              update_after_rejected=eager, on_event=report)
     Path(out_file).write_bytes(pickle.dumps(_summary(srv, r)))
     print("done", flush=True)
 

@@ -59,8 +59,8 @@ def load_merge_config(path: str | Path | None) -> tuple[AgentConfig, ServerConfi
 
 def serve_offline(server: MergeServer, keyframes: list[Keyframe], max_rounds: int = 10) -> MergeResult:
     """Feed keyframes to the server and answer its geometry requests from their sub-maps
-    (automerge_core.server.serve.serve, one update after all keyframes)."""
-    from automerge_core.server.serve import serve
+    (automerge_core.server.loop.serve, one update after all keyframes)."""
+    from automerge_core.server.loop import serve
 
     submaps = {(kf.segment_id, kf.index): kf.submap for kf in keyframes}
     return serve(server, keyframes, lambda seg, idx: submaps.get((seg, idx)), max_rounds=max_rounds)

@@ -2,16 +2,21 @@
 
     Keyframe (descriptor, pose)  ->  lcd           difference matrix, sequence matching,
                                                    k-means zones, RANSAC edge consistency
-                                 ->  registration  rough transform, sub-map ICP (geometry on request)
-                                 ->  clustering    overlap weights, spectral clustering
-                                 ->  backend       GTSAM pose graph per cluster
-                                 ->  MergeResult   clusters, T_map_odom per segment, the ledger
+                                 ->  verify        rough transform, sub-map ICP (registration;
+                                                   geometry on request)
+                                 ->  consistency   overlap weights, spectral clustering (clustering),
+                                                   pose graphs (graph, backend: GTSAM per cluster),
+                                                   contradicted overlaps dropped
+                                 ->  records       MergeResult: clusters, T_map_odom per segment, the ledger
 
-``store`` keeps all of it on disk (a restart loses nothing); ``merge_server``
-composes the stages (:class:`MergeServer`).
+``store`` keeps all of it on disk (a restart loses nothing); ``segments`` holds the
+keyframes in arrays; ``merge_server`` composes the stages (:class:`MergeServer`);
+``loop.serve`` feeds a server keyframes and answers its geometry requests without a network.
 """
 
 from automerge_core._lazy import lazy_exports
 
-__all__ = ["ClosureRecord", "MergeResult", "MergeServer", "OverlapRecord", "ServerConfig"]
-__getattr__ = lazy_exports(__name__, {name: "merge_server" for name in __all__})
+__all__ = ["ClosureRecord", "MergeResult", "MergeServer", "OverlapRecord", "ServerConfig", "serve"]
+__getattr__ = lazy_exports(__name__, {"ClosureRecord": "records", "MergeResult": "records",
+                                      "MergeServer": "merge_server", "OverlapRecord": "records",
+                                      "ServerConfig": "merge_server", "serve": "loop"})

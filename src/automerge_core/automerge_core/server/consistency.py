@@ -1,0 +1,124 @@
+"""Consistency rounds: weights, clusters, pose graphs, contradictions, until they agree.
+
+Each round takes the accepted overlaps not contradicted so far (the live ones):
+
+    overlap weights per pair  ->  spectral clusters  ->  pose graphs (automerge_core.server.graph)
+        ->  per cluster, the weakest overlap whose median closure residual exceeds the
+            tolerance is contradicted (its weight goes), and the round repeats;
+        ->  none: segments whose contradicted overlaps weigh at least ``ambiguity_ratio``
+            times their live ones are held out (all their overlaps contradicted), and
+            the round repeats; none either: done.
+
+So a merge made on weak early evidence is undone when later overlaps contradict it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from automerge_core.server.clustering import ClusteringConfig, overlap_weight, spectral_clusters
+from automerge_core.server.graph import GraphSolution
+from automerge_core.server.verify import Candidate
+
+__all__ = ["Consensus", "consistency_rounds"]
+
+Solve = Callable[[list[list[str]], list[int], list[Candidate]], GraphSolution]
+
+
+@dataclass
+class Consensus:
+    """What the consistency rounds settled on (indices into the candidates).
+
+    clusters: lists of segment ids, as spectral_clusters orders them; cluster_of:
+    segment -> index into clusters; weights: (a, b) -> summed weight of the live
+    overlaps of the pair; solution: the last round's pose graphs; accepted: the
+    candidates whose registration passed; contradicted: index -> why it was dropped.
+    """
+
+    clusters: list[list[str]]
+    cluster_of: dict[str, int]
+    weights: dict[tuple[str, str], float]
+    solution: GraphSolution
+    accepted: list[int]
+    contradicted: dict[int, str]
+
+
+def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solve, clustering: ClusteringConfig,
+                       *, tolerance_m: float, max_rounds: int, ambiguity_ratio: float) -> Consensus:
+    """Up to ``max_rounds`` drop-and-recluster rounds (plus the final solve) over the candidates."""
+    accepted = [k for k, c in enumerate(candidates) if c.accepted]
+    contradicted: dict[int, str] = {}
+    by_residual: list[int] = []  # the contradicted ones the optimized graphs disagree with
+    for round_ in range(max_rounds + 1):
+        live = [k for k in accepted if k not in contradicted]
+        weights = _pair_weights(candidates, live, clustering)
+        clusters = spectral_clusters(segs, weights, clustering)
+        solution = solve(clusters, live, candidates)
+        weakest = _weakest_disagreeing(candidates, live, clusters, solution.residuals_m, tolerance_m, clustering)
+        if round_ == max_rounds:
+            break
+        if weakest:
+            for _, neg_r, k in weakest.values():
+                contradicted[k] = f"contradicted by its cluster (median residual {-neg_r:.1f} m)"
+                by_residual.append(k)
+            continue
+        held_out = _ambiguous(candidates, live, by_residual, ambiguity_ratio, clustering)
+        if not held_out:
+            break
+        for k in live:
+            h = candidates[k].hypothesis
+            seg = h.seg_a if h.seg_a in held_out else h.seg_b if h.seg_b in held_out else None
+            if seg is not None:
+                contradicted[k] = f"ambiguous: {seg}'s overlaps place it inconsistently"
+    cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
+    return Consensus(clusters, cluster_of, weights, solution, accepted, contradicted)
+
+
+def _weight(c: Candidate, clustering: ClusteringConfig) -> float:
+    h = c.hypothesis
+    return overlap_weight(h.length_m, h.feature_distance, clustering)
+
+
+def _pair_weights(candidates: list[Candidate], live: list[int],
+                  clustering: ClusteringConfig) -> dict[tuple[str, str], float]:
+    """(a, b) -> summed weight of the pair's live overlaps."""
+    weights: dict[tuple[str, str], float] = {}
+    for k in live:
+        h = candidates[k].hypothesis
+        weights[(h.seg_a, h.seg_b)] = weights.get((h.seg_a, h.seg_b), 0.0) + _weight(candidates[k], clustering)
+    return weights
+
+
+def _weakest_disagreeing(candidates: list[Candidate], live: list[int], clusters: list[list[str]],
+                         residuals_m: dict[int, float], tolerance_m: float,
+                         clustering: ClusteringConfig) -> dict[int, tuple[float, float, int]]:
+    """Per cluster, the weakest overlap among those its optimized graph disagrees with:
+    cluster -> (weight, -residual, candidate index)."""
+    weakest: dict[int, tuple[float, float, int]] = {}
+    cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
+    for k in live:
+        h = candidates[k].hypothesis
+        if cluster_of[h.seg_a] != cluster_of[h.seg_b]:
+            continue
+        r = residuals_m.get(k)
+        if r is not None and r > tolerance_m:
+            c = cluster_of[h.seg_a]
+            cand = (_weight(candidates[k], clustering), -r, k)
+            if c not in weakest or cand < weakest[c]:
+                weakest[c] = cand
+    return weakest
+
+
+def _ambiguous(candidates: list[Candidate], live: list[int], contradicted: list[int], ratio: float,
+               clustering: ClusteringConfig) -> set[str]:
+    """Segments whose contradicted overlaps weigh >= ratio times their live ones."""
+    live_w: dict[str, float] = {}
+    contra_w: dict[str, float] = {}
+    for ks, acc in ((live, live_w), (contradicted, contra_w)):
+        for k in ks:
+            h = candidates[k].hypothesis
+            w = _weight(candidates[k], clustering)
+            for seg in (h.seg_a, h.seg_b):
+                acc[seg] = acc.get(seg, 0.0) + w
+    return {seg for seg, w in contra_w.items() if seg in live_w and w >= ratio * live_w[seg]}

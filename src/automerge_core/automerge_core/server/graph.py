@@ -1,0 +1,241 @@
+"""The clusters' pose graphs: which overlaps enter them, the solve, and the frozen segments.
+
+Per cluster of more than one segment (automerge_core.server.backend does the GTSAM
+work):
+
+    accepted overlaps of the cluster  ->  maximum-weight spanning tree (initial T_map_odom)
+                                      ->  graph overlaps: the tree's and each segment's heaviest
+                                      ->  closure factors, at most max_factors_per_overlap each
+                                      ->  solve, with the frozen segments as constants
+                                      ->  median closure residual of every overlap, also of
+                                          those left out of the graph (the consistency checks)
+
+After an update, :meth:`ClusterGraphs.freeze_settled` freezes the oldest settled
+segments of clusters that optimize more than max_optimized_segments, so a large
+cluster's graph stays the size of that many; the frozen poses are stored.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from automerge_core.geometry import inv_T
+from automerge_core.server.backend import BackendConfig, ClosureFactor, PoseGraphBackend, closure_residual_m
+from automerge_core.server.clustering import ClusteringConfig, overlap_weight
+from automerge_core.server.lcd import OverlapHypothesis
+from automerge_core.server.segments import SegmentArrays
+from automerge_core.server.store import KeyframeStore
+from automerge_core.server.verify import Candidate
+
+__all__ = ["ClusterGraphs", "GraphSolution", "Frozen"]
+
+log = logging.getLogger(__name__)
+
+# anchor (map frame) -> frozen segment -> (T_map_odom, (n, 4, 4) T_map_keyframe)
+Frozen = dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]
+_Edge = tuple[OverlapHypothesis, np.ndarray, int]  # hypothesis, T_a_b, candidate index
+
+
+@dataclass
+class GraphSolution:
+    """The solved pose graphs of all clusters.
+
+    T_map_odom: segment -> (4, 4) pose of its odometry frame in its cluster's map;
+    poses: segment -> (n, 4, 4) T_map_keyframe; residuals_m: candidate index -> median
+    closure residual [m] of the overlaps within a cluster; frozen: anchor -> the
+    segments the solve held frozen, in its frame.
+    """
+
+    T_map_odom: dict[str, np.ndarray]
+    poses: dict[str, np.ndarray]
+    residuals_m: dict[int, float]
+    frozen: Frozen
+
+
+class ClusterGraphs:
+    """Pose graphs of the clusters over the server's keyframe arrays, and the frozen segments."""
+
+    def __init__(self, store: KeyframeStore, segments: dict[str, SegmentArrays], backend: BackendConfig,
+                 clustering: ClusteringConfig, *, max_factors_per_overlap: int,
+                 max_graph_overlaps_per_segment: int, max_optimized_segments: int):
+        self.store, self.segments, self.clustering = store, segments, clustering
+        self.backend = PoseGraphBackend(backend)
+        self.max_factors_per_overlap = max_factors_per_overlap
+        self.max_graph_overlaps_per_segment = max_graph_overlaps_per_segment
+        self.max_optimized_segments = max_optimized_segments
+        self.frozen: Frozen = store.frozen()
+
+    def _odometry(self, seg: str) -> np.ndarray:
+        s = self.segments[seg]
+        return s.T[: s.n]
+
+    def solve(self, clusters: list[list[str]], live: list[int], candidates: list[Candidate]) -> GraphSolution:
+        """Pose graphs of the clusters from the ``live`` candidates (accepted, not contradicted)."""
+        T_map_odom: dict[str, np.ndarray] = {}
+        frozen_out: Frozen = {}
+        poses: dict[str, np.ndarray] = {}
+        residuals: dict[int, float] = {}
+        cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
+        per_cluster: dict[int, list[int]] = {}
+        for k in live:
+            h = candidates[k].hypothesis
+            if cluster_of[h.seg_a] == cluster_of[h.seg_b]:
+                per_cluster.setdefault(cluster_of[h.seg_a], []).append(k)
+        anchors = set()
+        for c, members in enumerate(clusters):
+            if len(members) == 1 or c not in per_cluster:
+                for s in members:
+                    T_map_odom[s] = np.eye(4)
+                    poses[s] = self._odometry(s).copy()
+                continue
+            anchors.add(members[0])
+            edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster[c]]
+            self._solve_cluster(members, edges, T_map_odom, poses, residuals, frozen_out)
+        self.backend.keep_only(anchors)
+        return GraphSolution(T_map_odom, poses, residuals, frozen_out)
+
+    def _solve_cluster(self, members: list[str], edges: list[_Edge], T_map_odom: dict[str, np.ndarray],
+                       poses: dict[str, np.ndarray], residuals: dict[int, float], frozen_out: Frozen) -> None:
+        anchor = members[0]
+        init, tree = _spanning_tree(anchor, members, edges, self.clustering)
+        in_graph = _graph_edges(edges, tree, self.max_graph_overlaps_per_segment, self.clustering)
+        own, others = self._frozen_in(anchor, members)
+        frozen = dict(own)
+        for segs in others.values():
+            frozen.update(segs)
+        odom = {s: self._odometry(s) for s in members if s not in frozen}
+        # the tree places members relative to the anchor; the map frame has it at its frozen pose
+        C = own[anchor][0] if anchor in own else np.eye(4)
+        init = {s: C @ T for s, T in init.items()}
+        init_group = {}
+        for frame, segs in others.items():  # warm start: the tree's place of one member
+            ref = next((s for s in sorted(segs) if s in init), None)
+            if ref is not None:
+                init_group[frame] = init[ref] @ inv_T(segs[ref][0])
+        factors: list[ClosureFactor] = []
+        owner: dict[tuple, int] = {}
+        left_out: list[tuple[int, list[ClosureFactor]]] = []
+        for h, T_a_b, k in edges:
+            Ta, Tb = self._odometry(h.seg_a), self._odometry(h.seg_b)
+            rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
+            mine = [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
+                    for m in _factor_rows(len(h.idx_a), self.max_factors_per_overlap)]
+            if k not in in_graph:
+                left_out.append((k, mine))
+                continue
+            factors += mine
+            owner.update((f.key(), k) for f in mine)
+        sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in own.items()},
+                                 {f: {s: P for s, (_, P) in segs.items()} for f, segs in others.items()},
+                                 init_group)
+        T_map_odom.update(sol.T_map_odom)
+        held = dict(own)
+        for frame, segs in others.items():  # re-expressed in this cluster's frame
+            G = sol.T_map_group[frame]
+            held.update((s, (G @ T, sol.poses[s])) for s, (T, _) in segs.items())
+        T_map_odom.update((s, T) for s, (T, _) in held.items())
+        poses.update(sol.poses)
+        if held:
+            frozen_out[anchor] = held
+        by_overlap: dict[int, list[float]] = {}
+        for key, r in sol.residuals_m.items():
+            by_overlap.setdefault(owner[key], []).append(r)
+        for k, mine in left_out:  # judged by the poses the graph settled on
+            by_overlap[k] = [closure_residual_m(sol.poses, f) for f in mine]
+        for k, rs in by_overlap.items():
+            residuals[k] = float(np.median(rs))
+
+    def _frozen_in(self, anchor: str, members: list[str]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], Frozen]:
+        """The cluster's frozen segments, less those that grew or left: those in its
+        anchor's frame, and the others by the frame (a former anchor) they froze in.
+        A former anchor's frame that holds the anchor becomes the anchor's (moved so
+        that the anchor's T_map_odom is the identity)."""
+        member = set(members)
+        by_frame: Frozen = {}
+        for frame, segs in self.frozen.items():
+            kept = {s: (T, P) for s, (T, P) in segs.items() if s in member and len(P) == self.segments[s].n}
+            if kept:
+                by_frame[frame] = kept
+        own = by_frame.pop(anchor, {})
+        holder = next((f for f, segs in by_frame.items() if anchor in segs), None)
+        if not own and holder is not None:
+            M = inv_T(by_frame[holder][anchor][0])
+            own = {s: (M @ T, M @ P) for s, (T, P) in by_frame.pop(holder).items()}
+        return own, by_frame
+
+    def freeze_settled(self, clusters: list[list[str]], solution: GraphSolution,
+                       settled: Callable[[str], bool]) -> None:
+        """After an update: freeze the oldest settled segments of clusters that optimize
+        more than ``max_optimized_segments``, down to half of them (the solve's frozen
+        ones stay frozen); stored when the set changes."""
+        cap = self.max_optimized_segments
+        frozen_now: Frozen = {}
+        for members in clusters:
+            anchor = members[0]
+            frozen = dict(solution.frozen.get(anchor, {}))
+            free = [s for s in members if s not in frozen]
+            if len(free) > cap:
+                oldest = sorted((s for s in free if settled(s)),
+                                key=lambda s: (int(self.segments[s].stamps[0]), s))
+                for s in oldest[: len(free) - cap // 2]:
+                    frozen[s] = (solution.T_map_odom[s].copy(), solution.poses[s].copy())
+                if oldest:
+                    log.info("cluster %s: %d of %d segments frozen", anchor, len(frozen), len(members))
+            if frozen:
+                frozen_now[anchor] = frozen
+        if {a: set(f) for a, f in frozen_now.items()} != {a: set(f) for a, f in self.frozen.items()}:
+            self.store.replace_frozen(frozen_now)
+        self.frozen = frozen_now
+
+    def num_frozen(self) -> int:
+        return sum(len(f) for f in self.frozen.values())
+
+
+def _factor_rows(n: int, k: int) -> list[int]:
+    """Of an overlap's n matches, the rows that become factors: at most k, evenly spread,
+    the first and the last included (the ends carry the overlap's rotation)."""
+    if n <= k:
+        return list(range(n))
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int)).tolist()
+
+
+def _graph_edges(edges: list[_Edge], tree: set[int], per_segment: int, ccfg: ClusteringConfig) -> set[int]:
+    """Overlap indices for the pose graph: the spanning tree's, and each segment's
+    ``per_segment`` heaviest (at most per_segment * segments beyond the tree)."""
+    ranked: dict[str, list[tuple[float, int]]] = {}
+    for h, _, k in edges:
+        w = overlap_weight(h.length_m, h.feature_distance, ccfg)
+        for seg in (h.seg_a, h.seg_b):
+            ranked.setdefault(seg, []).append((-w, k))
+    keep = set(tree)
+    for lst in ranked.values():
+        keep.update(k for _, k in sorted(lst)[:per_segment])
+    return keep
+
+
+def _spanning_tree(anchor: str, members: list[str], edges: list[_Edge],
+                   ccfg: ClusteringConfig) -> tuple[dict[str, np.ndarray], set[int]]:
+    """Initial T_map_odom per member from the anchor along the maximum-weight spanning
+    tree, and the tree's overlap indices."""
+    T = {anchor: np.eye(4)}
+    used: set[int] = set()
+    ranked = sorted(edges, key=lambda e: (-overlap_weight(e[0].length_m, e[0].feature_distance, ccfg),
+                                          e[0].seg_a, e[0].seg_b, e[0].direction))
+    changed = True
+    while changed and len(T) < len(members):
+        changed = False
+        for h, T_a_b, k in ranked:
+            if h.seg_a in T and h.seg_b not in T:
+                T[h.seg_b] = T[h.seg_a] @ T_a_b
+            elif h.seg_b in T and h.seg_a not in T:
+                T[h.seg_a] = T[h.seg_b] @ inv_T(T_a_b)
+            else:
+                continue
+            used.add(k)
+            changed = True
+            break
+    return T, used

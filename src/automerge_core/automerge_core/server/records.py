@@ -1,0 +1,154 @@
+"""What an update of the merge server returns: the clusters, the corrections and the ledger.
+
+:class:`MergeResult` holds the clusters, T_map_odom per segment and the optimized
+keyframe poses; :class:`OverlapRecord` one overlap hypothesis and its verdict
+(one per hypothesis verified, accepted or not); :class:`ClosureRecord` one matched
+keyframe pair of an overlap (the rows of loop_closures.csv), built on first use.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from automerge_core.server.clustering import ClusteringConfig, overlap_weight
+from automerge_core.server.lcd import OverlapHypothesis
+from automerge_core.server.verify import Candidate
+
+__all__ = ["ClosureRecord", "MergeResult", "OverlapRecord", "overlap_records"]
+
+
+@dataclass(slots=True)  # one per matched keyframe pair: many
+class ClosureRecord:
+    """One candidate loop closure (a matched keyframe pair of an overlap hypothesis).
+
+    status: "accepted", "pending_geometry", "rejected_registration" or
+    "contradicted"; reason: why it is not accepted ("" when it is).
+    """
+
+    seg_a: str
+    idx_a: int
+    stamp_a_ns: int
+    seg_b: str
+    idx_b: int
+    stamp_b_ns: int
+    direction: str
+    sequence_cost: float
+    zone: int
+    fitness: float
+    rmse_m: float
+    overlap_length_m: float
+    weight: float
+    accepted: bool
+    status: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        """The loop_closures.csv row (automerge_core.eval.report.CLOSURE_COLUMNS) plus status."""
+        return {"segment_a": self.seg_a, "segment_b": self.seg_b, "keyframe_a": self.idx_a,
+                "keyframe_b": self.idx_b, "stamp_a_s": self.stamp_a_ns * 1e-9,
+                "stamp_b_s": self.stamp_b_ns * 1e-9, "feature_distance": self.sequence_cost,
+                "direction": self.direction, "zone": self.zone,
+                "registration_fitness": self.fitness, "registration_rmse_m": self.rmse_m,
+                "accepted": self.accepted, "reason": self.reason or self.status,
+                "status": self.status, "overlap_length_m": self.overlap_length_m, "weight": self.weight}
+
+
+@dataclass(slots=True)
+class OverlapRecord:
+    """One overlap hypothesis of a pair (per traversal direction) and its verdict.
+
+    T_a_b: T_odomA_odomB (refined when accepted, rough otherwise).
+    """
+
+    seg_a: str
+    seg_b: str
+    direction: str
+    num_matches: int
+    length_m: float
+    feature_distance: float
+    weight: float
+    T_a_b: np.ndarray
+    fitness: float
+    rmse_m: float
+    accepted: bool
+    status: str
+    reason: str
+
+    def to_dict(self) -> dict:
+        """The closure ledger's record (the store's ``ledger`` table)."""
+        return {"seg_a": self.seg_a, "seg_b": self.seg_b, "direction": self.direction,
+                "num_matches": self.num_matches, "length_m": self.length_m, "weight": self.weight,
+                "status": self.status, "reason": self.reason, "T_a_b": np.asarray(self.T_a_b).tolist()}
+
+
+@dataclass
+class MergeResult:
+    """The server's state after an update.
+
+    clusters: lists of segment ids (sorted), ordered by smallest id; the first
+        id of a cluster is its anchor and names its map frame.
+    cluster_of: segment id -> index into clusters.
+    T_map_odom: segment id -> (4, 4) pose of its odometry frame in its cluster's map.
+    poses: segment id -> (n, 4, 4) optimized keyframe poses T_map_keyframe.
+    stamps_ns: segment id -> (n,) keyframe stamps.
+    closures, overlaps: the ledger (every candidate, accepted or not); the closure
+        records (one per matched keyframe pair) are built on first use.
+    matches: per overlap, the hypothesis whose keyframe matches its closures are.
+    weights: (a, b) with a < b -> w_ab of the accepted, uncontradicted overlaps.
+    overlap_m: (a, b) -> summed length of those overlaps [m].
+    revision: increments on every update.
+    stats: counters (keyframes accepted, buffered, rejected_<reason>, ...).
+    needed_geometry: sub-maps the server waits for.
+    """
+
+    revision: int
+    clusters: list[list[str]]
+    cluster_of: dict[str, int]
+    T_map_odom: dict[str, np.ndarray]
+    poses: dict[str, np.ndarray]
+    stamps_ns: dict[str, np.ndarray]
+    overlaps: list[OverlapRecord]
+    weights: dict[tuple[str, str], float]
+    overlap_m: dict[tuple[str, str], float]
+    stats: dict[str, int]
+    needed_geometry: list[tuple[str, int]]
+    matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)
+    _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
+
+    @property
+    def closures(self) -> list[ClosureRecord]:
+        # Lazily: at city scale hundreds of thousands of small records per update, and
+        # building them all each time leaves the object allocator's arenas fragmented.
+        if self._closures is None:
+            self._closures = [
+                ClosureRecord(o.seg_a, i, int(self.stamps_ns[o.seg_a][i]), o.seg_b, j,
+                              int(self.stamps_ns[o.seg_b][j]), o.direction, c, int(z), o.fitness,
+                              o.rmse_m, o.length_m, o.weight, o.accepted, o.status, o.reason)
+                for o, h in zip(self.overlaps, self.matches)
+                for i, j, c, z in zip(h.idx_a.tolist(), h.idx_b.tolist(), h.costs.tolist(), h.zones.tolist())]
+        return self._closures
+
+
+def overlap_records(candidates: list[Candidate], contradicted: dict[int, str],
+                    clustering: ClusteringConfig) -> list[OverlapRecord]:
+    """The verdict of every candidate: pending_geometry, rejected_registration,
+    contradicted (``contradicted``: candidate index -> why) or accepted (with its weight)."""
+    records: list[OverlapRecord] = []
+    for k, c in enumerate(candidates):
+        h, v = c.hypothesis, c.verification
+        w = overlap_weight(h.length_m, h.feature_distance, clustering)
+        if v is None:
+            status, reason, ok = "pending_geometry", "waiting for sub-map geometry", False
+        elif not v.accepted:
+            status, reason, ok = "rejected_registration", v.reason, False
+        elif k in contradicted:
+            status, reason, ok = "contradicted", contradicted[k], False
+        else:
+            status, reason, ok = "accepted", "", True
+        fit, rmse = (v.fitness, v.rmse_m) if v is not None else (float("nan"), float("nan"))
+        records.append(OverlapRecord(h.seg_a, h.seg_b, h.direction, len(h.idx_a), h.length_m, h.feature_distance,
+                                     w if ok else 0.0, c.T_a_b, fit, rmse, ok,
+                                     status, reason))
+    return records

@@ -1,0 +1,204 @@
+"""Verification of overlap hypotheses: sub-map registration, cached in the store.
+
+    OverlapHypothesis  ->  rough transform (matched keyframe poses)
+                       ->  the verify pairs' sub-map ICP (automerge_core.server.registration)
+                       ->  Verification (T_a_b, fitness, rmse_m, accepted, reason)
+
+A hypothesis whose sub-maps have not arrived yet is not verified: its keyframes
+are noted as needed (the server requests them) and its :class:`Candidate` has no
+verification. The verify pairs of a hypothesis depend on the hypothesis alone, so
+the verdict does not depend on when updates ran; the verdicts (and the pair ICPs
+behind them) are cached in the store, so a restarted server does not register
+again. :func:`verify_heaviest` verifies hypotheses from the heaviest down within
+the per-segment cap and says which ones to forget.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from automerge_core.errors import InputError
+from automerge_core.server.lcd import OverlapHypothesis
+from automerge_core.server.registration import (RegistrationConfig, RegistrationResult, icp_point_to_plane,
+                                                refine_overlap, rough_transform, verify_pairs_of)
+from automerge_core.server.segments import SegmentArrays
+from automerge_core.server.store import KeyframeStore
+
+__all__ = ["Candidate", "Verification", "Verifier", "verify_heaviest"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, slots=True)
+class Verification:
+    """The verdict of an overlap hypothesis's sub-map registration.
+
+    T_a_b: T_odomA_odomB, refined (the rough fit when rejected); fitness: of the best
+    valid pair (or the best tried); rmse_m: its point-to-plane RMSE [m], NaN when no
+    pair registered; accepted; reason: "" or why it was rejected.
+    """
+
+    T_a_b: np.ndarray
+    fitness: float
+    rmse_m: float
+    accepted: bool
+    reason: str
+
+    @classmethod
+    def of(cls, res: RegistrationResult) -> Verification:
+        return cls.from_dict({"T_a_b": res.T_a_b.tolist(), "fitness": res.fitness,
+                              "rmse_m": res.rmse_m if np.isfinite(res.rmse_m) else None,
+                              "accepted": res.accepted, "reason": res.reason})
+
+    def to_dict(self) -> dict:
+        """The store's JSON form (rmse_m None when not finite)."""
+        return {"T_a_b": np.asarray(self.T_a_b).tolist(), "fitness": self.fitness,
+                "rmse_m": self.rmse_m if np.isfinite(self.rmse_m) else None,
+                "accepted": self.accepted, "reason": self.reason}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> Verification:
+        return cls(np.asarray(d["T_a_b"], dtype=np.float64), float(d["fitness"]),
+                   float("nan") if d["rmse_m"] is None else float(d["rmse_m"]), bool(d["accepted"]),
+                   str(d["reason"]))
+
+
+@dataclass(frozen=True, slots=True)
+class Candidate:
+    """An overlap hypothesis with its rough transform and its verification (None while
+    sub-map geometry is missing)."""
+
+    hypothesis: OverlapHypothesis
+    T_rough: np.ndarray
+    verification: Verification | None
+
+    @property
+    def accepted(self) -> bool:
+        """Registered and accepted (a candidate for the clusters)."""
+        return self.verification is not None and self.verification.accepted
+
+    @property
+    def T_a_b(self) -> np.ndarray:
+        """T_odomA_odomB: the verification's, the rough one while there is none."""
+        return self.T_rough if self.verification is None else self.verification.T_a_b
+
+
+def _overlap_key(h: OverlapHypothesis, pairs: list[tuple[int, int]]) -> str:
+    return f"{h.seg_a}|{h.seg_b}|{h.direction}|" + ",".join(f"{i}:{j}" for i, j in pairs)
+
+
+class Verifier:
+    """Verifies hypotheses from the server's keyframes and the sub-maps in its store, and
+    keeps account of that geometry: which sub-maps are stored, which the agents no longer
+    hold (``unavailable``, stored too) and which the hypotheses verified since
+    :meth:`start` still need."""
+
+    def __init__(self, store: KeyframeStore, segments: dict[str, SegmentArrays], config: RegistrationConfig,
+                 keep_geometry: bool):
+        self.store, self.segments, self.config, self.keep_geometry = store, segments, config, keep_geometry
+        self.geometry: set[tuple[str, int]] = store.geometry_keys()
+        self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
+        self.needed: set[tuple[str, int]] = set()
+
+    def start(self) -> None:
+        """A new round of verification: what is needed is noted afresh."""
+        self.needed = set()
+
+    def needed_geometry(self) -> list[tuple[str, int]]:
+        """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for (sorted)."""
+        return sorted(self.needed - self.geometry - self.unavailable)
+
+    def mark_unavailable(self, key: tuple[str, int]) -> None:
+        self.unavailable.add(key)
+        self.store.set_meta("unavailable", sorted(self.unavailable))
+
+    def put_geometry(self, key: tuple[str, int], points: np.ndarray) -> None:
+        self.store.put_geometry(key[0], key[1], points)
+        self.geometry.add(key)
+
+    def verify(self, h: OverlapHypothesis) -> Candidate:
+        """The hypothesis with its (cached) verification, or none while geometry is missing."""
+        A, B = self.segments[h.seg_a], self.segments[h.seg_b]
+        rcfg = self.config
+        T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, rcfg)
+        # The pairs depend on the hypothesis only (not on what was registered before), so
+        # the final poses do not depend on when updates ran; pair ICPs stay cached.
+        pairs = verify_pairs_of(h.idx_a, h.idx_b, rcfg.num_verify_pairs)
+        key = _overlap_key(h, pairs)
+        cached = self.store.get_registration(key)
+        if cached is not None:
+            return Candidate(h, T_rough, Verification.from_dict(cached))
+        wanted = [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
+        missing = [k for k in wanted if k not in self.geometry and k not in self.unavailable]
+        if missing:
+            self.needed.update(missing)
+            return Candidate(h, T_rough, None)
+        usable = [(i, j) for i, j in pairs
+                  if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
+        if not usable:
+            res = RegistrationResult(T_rough, T_rough, 0.0, float("inf"), False,
+                                     "no sub-map geometry available", [])
+        else:
+            centre_b = B.T[h.idx_b, :3, 3].mean(0)
+            res = refine_overlap(T_rough, usable, A.T[: A.n], B.T[: B.n],
+                                 lambda i, j, T0, again: self._register_pair(h.seg_a, i, h.seg_b, j, T0, again),
+                                 centre_b, rcfg)
+        verification = Verification.of(res)
+        self.store.put_registration(key, verification.to_dict())
+        if not self.keep_geometry:
+            self.store.drop_geometry(wanted)
+        log.debug("registration %s: %s", key, verification)
+        return Candidate(h, T_rough, verification)
+
+    def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
+                       T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
+        """ICP of two keyframes' sub-maps, cached per keyframe pair and try (in the store only:
+        registrations grow with the overlaps, which grow with the square of the passes)."""
+        key = f"pair|{seg_a}|{ia}|{seg_b}|{ib}" + ("|reseeded" if reseeded else "")
+        hit = self.store.get_registration(key)
+        if hit is None:
+            source, target = self.store.get_geometry(seg_b, ib), self.store.get_geometry(seg_a, ia)
+            if source is None or target is None:  # verify() registers only pairs with stored geometry
+                raise InputError(f"{key}: sub-map geometry not in the store")
+            T, fit, rmse = icp_point_to_plane(source, target, T_init, self.config)
+            hit = {"T": T.tolist(), "fitness": fit, "rmse_m": rmse if np.isfinite(rmse) else None}
+            self.store.put_registration(key, hit)
+        rmse = float("inf") if hit["rmse_m"] is None else float(hit["rmse_m"])
+        return np.asarray(hit["T"]), float(hit["fitness"]), rmse
+
+
+def verify_heaviest(hyps: list[OverlapHypothesis], weights: list[float],
+                    verify: Callable[[OverlapHypothesis], Candidate], settled: Callable[[OverlapHypothesis], bool],
+                    cap: int) -> tuple[list[Candidate], list[int]]:
+    """The candidates of the hypotheses a per-segment cap lets through (in the order given),
+    verified heaviest first, and the indices of the hypotheses to forget.
+
+    weights: each hypothesis's overlap weight; settled: whether its pair is settled (no
+    segment of it grew); cap: max_verified_overlaps_per_segment (0: verify all). A
+    hypothesis whose two segments both hold ``cap`` heavier accepted ones is left out;
+    it is forgotten when its pair is settled and both segments hold that many heavier
+    accepted ones of settled pairs, which only more keyframes of those segments could
+    change, and those match the pair afresh.
+    """
+    out: list[Candidate | None] = [None] * len(hyps)
+    held: dict[str, int] = {}  # accepted overlaps per segment so far, heaviest first
+    held_settled: dict[str, int] = {}  # of them, those of settled pairs
+    forget: list[int] = []
+    for k in sorted(range(len(hyps)), key=lambda k: (-weights[k], k)):
+        h = hyps[k]
+        is_settled = settled(h)
+        if cap and held.get(h.seg_a, 0) >= cap and held.get(h.seg_b, 0) >= cap:
+            if is_settled and held_settled.get(h.seg_a, 0) >= cap and held_settled.get(h.seg_b, 0) >= cap:
+                forget.append(k)
+            continue
+        out[k] = candidate = verify(h)
+        if candidate.accepted:
+            for seg in (h.seg_a, h.seg_b):
+                held[seg] = held.get(seg, 0) + 1
+                if is_settled:
+                    held_settled[seg] = held_settled.get(seg, 0) + 1
+    return [c for c in out if c is not None], forget
