@@ -1,0 +1,43 @@
+"""The verification record: the store's JSON dicts in and out, unchanged."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+
+from automerge_core.geometry import make_T, rot_z
+from automerge_core.server.lcd import OverlapHypothesis
+from automerge_core.server.registration import RegistrationResult
+from automerge_core.server.verify import Candidate, Verification
+
+T = make_T(rot_z(0.4), np.array([3.0, -2.0, 0.1]))
+
+
+def test_a_stored_registration_loads_and_is_written_back_the_same():
+    for stored in ({"T_a_b": T.tolist(), "fitness": 0.72, "rmse_m": 0.11, "accepted": True, "reason": ""},
+                   {"T_a_b": T.tolist(), "fitness": 0.0, "rmse_m": None, "accepted": False,
+                    "reason": "no sub-map geometry available"}):
+        text = json.dumps(stored)  # as the store holds it
+        v = Verification.from_dict(json.loads(text))
+        np.testing.assert_array_equal(v.T_a_b, T)
+        assert v.accepted is stored["accepted"] and v.reason == stored["reason"]
+        assert (np.isnan(v.rmse_m) if stored["rmse_m"] is None else v.rmse_m == stored["rmse_m"])
+        assert json.dumps(v.to_dict()) == text
+
+
+def test_of_a_registration_result_is_what_its_stored_form_reads_back():
+    res = RegistrationResult(T, T, 0.5, float("inf"), False, "too few valid pairs", [])
+    v = Verification.of(res)
+    back = Verification.from_dict(json.loads(json.dumps(v.to_dict())))
+    assert json.dumps(back.to_dict()) == json.dumps(v.to_dict())
+    assert v.to_dict()["rmse_m"] is None and np.isnan(v.rmse_m) and np.isnan(back.rmse_m)  # not finite: NaN
+
+
+def test_a_candidate_without_verification_is_not_accepted_and_keeps_its_rough_transform():
+    h = OverlapHypothesis("A", "B", "same", np.arange(3), np.arange(3), np.zeros(3), 10.0, 0.1, 3, np.zeros(3, int))
+    rough = np.eye(4)
+    pending = Candidate(h, rough, None)
+    assert not pending.accepted and pending.T_a_b is rough
+    done = Candidate(h, rough, Verification(T, 0.9, 0.05, True, ""))
+    assert done.accepted and done.T_a_b is done.verification.T_a_b
