@@ -109,7 +109,7 @@ class KeyframeLimits:
         magnitude below 1e-3; a scaled, sheared or mirrored matrix does not.
     unit_tolerance: largest relative deviation of a descriptor's norm from 1
         [not_unit_descriptor] (see the module docstring: float32 rounding only).
-    max_descriptor_dim: longest descriptor [entries, oversized_descriptor]. 16384
+    max_descriptor_dim: longest descriptor [entries, oversized_descriptor]. 2**14 = 16384
         float32 (64 KiB) is many times the longest model's (automerge_core.descriptor);
         an 8 MB vector is a payload attack.
     max_model_chars: longest model name [characters, bad_model]; names are
@@ -125,7 +125,7 @@ class KeyframeLimits:
     max_distance_m: float = 1e7
     rigid_tolerance: float = 1e-3
     unit_tolerance: float = 1e-3
-    max_descriptor_dim: int = 16384
+    max_descriptor_dim: int = 2**14
     max_model_chars: int = 128
     max_geometry_points: int = 1_000_000
 

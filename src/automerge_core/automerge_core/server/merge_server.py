@@ -49,7 +49,7 @@ from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.consistency import Consensus, consistency_rounds
 from automerge_core.server.graph import ClusterGraphs
 from automerge_core.server.lcd import LcdConfig, OverlapHypothesis, PairMatcher
-from automerge_core.server.records import ClosureRecord, MergeResult, OverlapRecord, overlap_records
+from automerge_core.server.records import ClosureRecord, MergeResult, OverlapRecord, ledger_record, overlap_records
 from automerge_core.server.registration import RegistrationConfig
 from automerge_core.server.segments import SegmentArrays
 from automerge_core.server.store import KeyframeStore, StoreConfig
@@ -332,7 +332,7 @@ class MergeServer:
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
-        self.store.replace_ledger([o.to_dict() for o in result.overlaps], consensus.weights)
+        self.store.replace_ledger([ledger_record(o) for o in result.overlaps], consensus.weights)
         release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
         return result
 

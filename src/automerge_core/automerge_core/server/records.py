@@ -16,7 +16,7 @@ from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.lcd import OverlapHypothesis
 from automerge_core.server.verify import Candidate
 
-__all__ = ["ClosureRecord", "MergeResult", "OverlapRecord", "overlap_records"]
+__all__ = ["ClosureRecord", "MergeResult", "OverlapRecord", "ledger_record", "overlap_records"]
 
 
 @dataclass(slots=True)  # one per matched keyframe pair: many
@@ -75,12 +75,6 @@ class OverlapRecord:
     accepted: bool
     status: str
     reason: str
-
-    def to_dict(self) -> dict:
-        """The closure ledger's record (the store's ``ledger`` table)."""
-        return {"seg_a": self.seg_a, "seg_b": self.seg_b, "direction": self.direction,
-                "num_matches": self.num_matches, "length_m": self.length_m, "weight": self.weight,
-                "status": self.status, "reason": self.reason, "T_a_b": np.asarray(self.T_a_b).tolist()}
 
 
 @dataclass
@@ -152,3 +146,10 @@ def overlap_records(candidates: list[Candidate], contradicted: dict[int, str],
                                      w if ok else 0.0, c.T_a_b, fit, rmse, ok,
                                      status, reason))
     return records
+
+
+def ledger_record(o: OverlapRecord) -> dict:
+    """An overlap's record in the closure ledger (the store's ``ledger`` table)."""
+    return {"seg_a": o.seg_a, "seg_b": o.seg_b, "direction": o.direction, "num_matches": o.num_matches,
+            "length_m": o.length_m, "weight": o.weight, "status": o.status, "reason": o.reason,
+            "T_a_b": np.asarray(o.T_a_b).tolist()}
