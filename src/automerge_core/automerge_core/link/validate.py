@@ -55,6 +55,7 @@ from __future__ import annotations
 import math
 from collections.abc import Collection
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -179,7 +180,7 @@ def check_keyframe(kf: object, limits: KeyframeLimits = KeyframeLimits(), *,
         raise Rejection("malformed", f"{type(exc).__name__}: {exc}") from exc
 
 
-def _check_keyframe(kf: object, limits: KeyframeLimits, allowed_agents: Collection[str],
+def _check_keyframe(kf: Any, limits: KeyframeLimits, allowed_agents: Collection[str],
                     model: str | None, dim: int | None) -> Keyframe:
     seg = kf.segment_id
     try:
