@@ -27,7 +27,7 @@ from ros.procs import spawn, stop_process, tail  # noqa: E402
 def _agent(seg: str, repo_root, log: Path) -> subprocess.Popen:
     return spawn(["automerge_agent", "--ros-args", "-r", f"__ns:=/{seg}",
                   "--params-file", str(repo_root / "config" / "agent.yaml"),
-                  "-p", "idle_flush_s:=3.0", "-p", "sensors_reliable:=true", "-p", "resend_after_s:=3.0"], log)
+                  "-p", "idle_flush_s:=3.0", "-p", "sensors_reliable:=true", "-p", "outbox.resend_after_s:=3.0"], log)
 
 
 def test_agent_restart_keeps_both_lives_apart(tiny_dataset, ros_domain, repo_root, tmp_path) -> None:

@@ -37,8 +37,9 @@ class AgentNodeConfig:
     points_queue_depth: best-effort scan queue [messages] (a momentarily slow agent
         catches up instead of losing scans).
     imu_queue_depth: best-effort IMU queue [messages] (200 Hz for 5 s).
-    idle_flush_s: wall time [s] without a scan after which the pending sub-maps are
-        sent (the stream paused: a bag ended, a driver died); the segment stays open.
+    idle_flush_s: wall time [s] without a scan or IMU sample after which the scans
+        still waiting for IMU samples are processed and the pending sub-maps are sent
+        (the stream paused: a bag ended, a driver died); the segment stays open.
     warn_period_s: at most one warning per reason per this many seconds.
     sync: merging of the scan and IMU streams (automerge_core.link.sync).
     outbox: re-sending of unacknowledged keyframes (automerge_core.link.outbox).

@@ -127,9 +127,9 @@ class AgentNode(Node):
         self.create_subscription(PointCloud2, "points", self._on_points,
                                  qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.points_queue_depth),
                                  callback_group=scans)
-        self.create_subscription(Imu, "imu", self._on_imu,
-                                 qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.imu_queue_depth),
-                                 callback_group=MutuallyExclusiveCallbackGroup())
+        self._imu_sub = self.create_subscription(
+            Imu, "imu", self._on_imu, qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.imu_queue_depth),
+            callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(AgentCorrection, "automerge/correction", self._on_correction, qos.CORRECTIONS,
                                  callback_group=control)
         self.create_subscription(KeyframeGeometryRequest, "/automerge/geometry_requests", self._on_geometry_request,
@@ -183,16 +183,38 @@ class AgentNode(Node):
         self._drain()
 
     def _on_imu(self, msg: Imu) -> None:
-        try:
-            sample = imu_to_sample(msg)
-        except (InputError, ValueError) as exc:
-            self._reject("malformed_imu", str(exc))
-            return
+        samples = []
+        for m in [msg, *self._take_queued_imu()]:
+            try:
+                samples.append(imu_to_sample(m))
+            except (InputError, ValueError) as exc:
+                self._reject("malformed_imu", str(exc))
+        now = time.monotonic()
         with self._sync_lock:
-            self.sync.add_imu(sample, time.monotonic())
+            for sample in samples:
+                self.sync.add_imu(sample, now)
             waiting = self.sync.waiting_scans
         if waiting:
             self._wake_scans.trigger()
+
+    def _take_queued_imu(self, limit: int = 2000) -> list[Imu]:
+        """The IMU messages already queued behind this one, taken in one go. rclpy's executor
+        takes one message per subscription per round, and each round costs about a
+        millisecond of Python: at 200 Hz, with several agents on a loaded machine, the IMU
+        fell tens of seconds behind its scans (the executor's own take, as it does it; this
+        subscription's callback group is exclusive, so no other thread takes from it)."""
+        out: list[Imu] = []
+        sub = self._imu_sub
+        try:
+            with sub.handle:
+                while len(out) < limit:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                    if taken is None:
+                        break
+                    out.append(taken[0])
+        except Exception as exc:  # an rclpy without this handle API: one message per callback
+            self._warn("imu_batch", f"cannot take queued IMU messages in one go: {exc}")
+        return out
 
     def _drain(self, force: bool = False) -> None:
         """Process the next scan the sync releases (with the IMU samples before it), and
@@ -361,7 +383,11 @@ class AgentNode(Node):
     @_exclusive
     def _on_timer(self) -> None:
         now = time.monotonic()
-        idle = self._last_scan_wall is not None and now - self._last_scan_wall > self.params.idle_flush_s
+        # Idle: neither a scan nor an IMU sample for idle_flush_s (a player held back by a slow
+        # IMU reader sends no scans meanwhile, but the stream has not ended).
+        with self._sync_lock:
+            last_input = max(self._last_scan_wall or 0.0, self.sync.last_imu_arrival_s or 0.0)
+        idle = self._last_scan_wall is not None and now - last_input > self.params.idle_flush_s
         if idle and not self._flushed:
             self._drain(force=True)
             # The stream paused (bag ended, link stalled, driver died): send the pending

@@ -8,8 +8,10 @@ Used by the demo and the integration tests, and handy on a live system:
 Writes OUT/global_poses/<agent>/<map frame>.tum (every PoseStamped received on
 /<agent>/global_pose, one file per map frame, '/' written as '__'), OUT/global_paths/<agent>.tum
 (the agent's latest keyframe Path in the map frame, i.e. after the last
-correction it received), OUT/status.json (the last MergeStatus, and each agent's
-last diagnostics counters under "agents"), asks the server's
+correction it received), OUT/status.json (the last MergeStatus, each agent's
+last diagnostics counters under "agents", and the timeline the demo's time to
+merge is judged from: the wall time and stamp of each agent's first scan, every
+change of the clusters, and when each agent's global poses arrived), asks the server's
 /automerge/save_results to write into OUT, and exits 0. Settled: every agent
 reports its stream flushed (diagnostics ``stream_flushed``: its bag ended) and
 nothing unacknowledged (``keyframes_unacked`` 0: the server holds all it sent),
@@ -20,6 +22,7 @@ unchanged for ``settle_s`` seconds. Exits 1 when not settled after ``timeout_s``
 from __future__ import annotations
 
 import json
+import struct
 import sys
 import time
 from pathlib import Path
@@ -30,6 +33,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
+from sensor_msgs.msg import PointCloud2
 
 from automerge_core.io.tum import write_tum
 from automerge_core.node_config import RecorderNodeConfig
@@ -52,7 +56,14 @@ class Recorder(Node):
         self.flushed: dict[str, bool] = {a: False for a in self.agents}
         self.counters: dict[str, dict[str, str]] = {}
         self.paths: dict[str, PathMsg] = {}
+        self.first_scan: dict[str, tuple[float, int]] = {}  # agent -> (wall s, stamp ns) of its first scan
+        self.clusters_seen: list[tuple[float, dict[str, int]]] = []  # (wall s, segment -> cluster) on change
+        self._scan_subs: dict[str, object] = {}
         for agent in self.agents:
+            # Raw and dropped after the first message: only its stamp and arrival are wanted.
+            self._scan_subs[agent] = self.create_subscription(
+                PointCloud2, f"/{agent}/points", lambda raw, a=agent: self._on_first_scan(a, raw),
+                qos.sensor(1), raw=True)
             self.create_subscription(PoseStamped, f"/{agent}/global_pose",
                                      lambda msg, a=agent: self._on_pose(a, msg), 100)
             self.create_subscription(PathMsg, f"/{agent}/global_path",
@@ -66,9 +77,22 @@ class Recorder(Node):
         self._changed_at = time.monotonic()
         self._t0 = time.monotonic()
 
+    def _on_first_scan(self, agent: str, raw: bytes) -> None:
+        if agent in self.first_scan:
+            return
+        # CDR: 4 bytes of encapsulation, then header.stamp (int32 sec, uint32 nanosec), little endian
+        sec, nanosec = struct.unpack_from("<iI", raw, 4)
+        self.first_scan[agent] = (time.time(), sec * 1_000_000_000 + nanosec)
+
+    def drop_scan_subscriptions(self) -> None:
+        """After their first message (from the spin loop: not inside a callback of theirs)."""
+        for agent in [a for a in self._scan_subs if a in self.first_scan]:
+            self.destroy_subscription(self._scan_subs.pop(agent))
+
     def _on_pose(self, agent: str, msg: PoseStamped) -> None:
         try:
-            self.poses[agent].append((stamp_to_ns(msg.header.stamp), pose_to_T(msg.pose), msg.header.frame_id))
+            self.poses[agent].append((stamp_to_ns(msg.header.stamp), pose_to_T(msg.pose), msg.header.frame_id,
+                                      time.time()))
         except ValueError:
             pass
 
@@ -86,6 +110,9 @@ class Recorder(Node):
                      msg.closures_accepted, msg.closures_rejected, msg.geometry_pending)
         if signature != self._signature:
             self._signature, self._changed_at = signature, time.monotonic()
+        clusters = dict(zip(msg.segments, (int(c) for c in msg.segment_cluster)))
+        if not self.clusters_seen or self.clusters_seen[-1][1] != clusters:
+            self.clusters_seen.append((time.time(), clusters))
         self.status = msg
 
     def settled(self) -> bool:
@@ -128,6 +155,11 @@ class Recorder(Node):
             "global_pose_frames": {a: sorted({r[2] for r in rows}) for a, rows in self.poses.items()},
             "global_path_frames": {a: p.header.frame_id for a, p in self.paths.items()},
         }
+        status["timeline"] = {
+            "first_scan": {a: {"wall_s": w, "stamp_ns": s} for a, (w, s) in self.first_scan.items()},
+            "clusters": [{"wall_s": w, "segment_cluster": c} for w, c in self.clusters_seen],
+            "global_poses": {a: [[r[3], r[0], r[2]] for r in rows] for a, rows in self.poses.items()},  # wall, stamp, frame
+        }
         status["agents"] = {a: {k: int(v) if v.lstrip("-").isdigit() else v for k, v in c.items()}
                             for a, c in self.counters.items()}
         (self.out_dir / "status.json").write_text(json.dumps(status, indent=2) + "\n")
@@ -141,6 +173,7 @@ def main(args: list[str] | None = None) -> int:
     try:
         while rclpy.ok() and not node.settled() and not node.timed_out():
             rclpy.spin_once(node, timeout_sec=0.2)
+            node.drop_scan_subscriptions()
         if node.settled():
             rc = 0 if node.save() else 1
         else:

@@ -13,15 +13,13 @@ from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_precisio
                                          wrong_merges_from_poses)
 from automerge_core.eval.report import MergeOutputs
 from automerge_core.io.tum import read_tum
+from automerge_core.link.segment_ids import agent_of
 
 __all__ = ["evaluate_outputs", "evaluate_run", "load_outputs", "write_markdown_report", "expected_clusters",
-           "clusters_match",
-           "plot_against_ground_truth"]
+           "clusters_match", "judge", "time_to_merge", "plot_against_ground_truth"]
 
 
-def _base(segment: str) -> str:
-    """The recording a (sub-)segment comes from: an agent splits "seg" into "seg", "seg#1", ..."""
-    return segment.split("#", 1)[0]
+_base = agent_of  # the recording a (sub-)segment comes from: "seg", "seg#1", ... -> "seg"
 
 
 def _gt_at(gt: Any, segment: str, stamps_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -164,7 +162,7 @@ def _delivery(out_dir: Path) -> dict[str, Any]:
     status = json.loads(status_file.read_text()) if status_file.is_file() else {}
     held: dict[str, int] = {}
     for seg, n in zip(status.get("segments", []), status.get("segment_keyframes", [])):
-        held[seg.split("#")[0]] = held.get(seg.split("#")[0], 0) + int(n)
+        held[_base(seg)] = held.get(_base(seg), 0) + int(n)
     out = {}
     for agent, c in sorted(status.get("agents", {}).items()):
         sent = int(c.get("keyframes_sent", 0))
@@ -187,7 +185,83 @@ def _live_pose_files(out_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     return files
 
 
-def evaluate_run(out_dir: Path, gt: Any) -> dict[str, Any]:
+def time_to_merge(timeline: dict[str, Any], gt: Any, *, rate: float = 1.0, road_m: float = 50.0,
+                  near_m: float = 10.0) -> dict[str, float | None]:
+    """Per robot: seconds of its sensor time from having driven ``road_m`` of road another
+    robot had already mapped (its true positions within ``near_m`` of that robot's, passed
+    earlier in wall time) to its first global_pose in a map frame it shares with another
+    robot (per the clusters the server reported at the pose's arrival); None if that never
+    came while it drove. Negative: merged before ``road_m`` of shared road. Robots that
+    never drive ``road_m`` of mapped road are left out. ``timeline``: the recorder's
+    (status.json); the replay ``rate`` maps wall to sensor time."""
+    from scipy.spatial import cKDTree
+
+    first = timeline.get("first_scan", {})
+    tracks = {}
+    for robot, f in first.items():
+        if robot not in gt.segments:
+            continue
+        stamps, T = gt.poses(robot)
+        tracks[robot] = (T[:, :3, 3], f["wall_s"] + (stamps - f["stamp_ns"]) * 1e-9 / rate)
+    snapshots = [(c["wall_s"], c["segment_cluster"]) for c in timeline.get("clusters", [])]
+    out: dict[str, float | None] = {}
+    for r, (P, wall) in tracks.items():
+        mapped = np.zeros(len(P), bool)
+        for q, (Q, wall_q) in tracks.items():
+            if q == r:
+                continue
+            for i, near in enumerate(cKDTree(Q).query_ball_point(P, near_m)):
+                if near and not mapped[i]:
+                    mapped[i] = bool(np.min(wall_q[near]) < wall[i])
+        shared = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(P, axis=0), axis=1) * mapped[1:])])
+        reached = np.flatnonzero(shared >= road_m)
+        if not len(reached):
+            continue
+        t50 = float(wall[reached[0]])
+        merged_at = None
+        for w, _stamp, frame in timeline.get("global_poses", {}).get(r, []):
+            k = max((i for i, (ws, _) in enumerate(snapshots) if ws <= w), default=None)
+            if k is None:
+                continue
+            clusters = snapshots[k][1]
+            anchor = frame.rpartition("map_")[2]
+            c = clusters.get(anchor)
+            if c is not None and any(_base(s) == r for s, ci in clusters.items() if ci == c) and \
+                    any(_base(s) != r for s, ci in clusters.items() if ci == c):
+                merged_at = w
+                break
+        drove_until = float(wall[-1])
+        out[r] = None if merged_at is None or merged_at > drove_until else round((merged_at - t50) * rate, 1)
+    return out
+
+
+def judge(evaluation: dict[str, Any], *, max_ate_m: float = 1.0) -> list[str]:
+    """What misses the demo's targets, one line each (empty: all met): the expected clusters,
+    no wrong merge, merged keyframe ATE within ``max_ate_m``, no keyframe lost, no scan
+    processed without its IMU samples, every overlapping robot merged while it drove."""
+    failures = []
+    if evaluation.get("error"):
+        return [evaluation["error"]]
+    if not evaluation.get("clusters_match"):
+        failures.append(f"clusters differ from the expected {evaluation.get('clusters_expected')}")
+    for w in evaluation.get("wrong_merges", []):
+        failures.append(f"wrong merge: {w.get('segment')} placed {w.get('error_m', 0.0):.1f} m off")
+    for k, c in evaluation.get("clusters_ate", {}).items():
+        if c.get("ate_rmse_m") is not None and c["ate_rmse_m"] > max_ate_m:
+            failures.append(f"cluster {k} {c.get('segments')}: merged keyframe ATE {c['ate_rmse_m']} m > {max_ate_m} m")
+    lost = evaluation.get("delivery", {}).get("_total", {}).get("lost", 0)
+    if lost:
+        failures.append(f"{lost} keyframes sent but not held by the server")
+    for agent, n in evaluation.get("scans_without_imu", {}).items():
+        if n:
+            failures.append(f"{agent}: {n} scans processed without their IMU samples")
+    for robot, t in evaluation.get("time_to_merge_s", {}).items():
+        if t is None:
+            failures.append(f"{robot}: no pose in the shared map frame while it drove")
+    return failures
+
+
+def evaluate_run(out_dir: Path, gt: Any, *, rate: float = 1.0) -> dict[str, Any]:
     """Evaluate a demo/online run directory (server outputs + the recorder's files)."""
     out_dir = Path(out_dir)
     if not (out_dir / "report.json").is_file():
@@ -205,6 +279,13 @@ def evaluate_run(out_dir: Path, gt: Any) -> dict[str, Any]:
     delivery = _delivery(out_dir)
     if delivery:
         result["delivery"] = delivery
+    status_file = out_dir / "status.json"
+    status = json.loads(status_file.read_text()) if status_file.is_file() else {}
+    agents = status.get("agents", {})
+    result["scans_without_imu"] = {a: int(c.get("scans_without_imu", c.get("imu_sync_timeouts", 0)))
+                                   for a, c in sorted(agents.items())}
+    result["lag_s_final"] = {a: c.get("lag_s") for a, c in sorted(agents.items())}
+    result["time_to_merge_s"] = time_to_merge(status.get("timeline", {}), gt, rate=rate)
     sent = outputs.extra.get("bytes_received", {})
     if sent:
         result["bytes_per_km"] = {s: round(sum(v.values()) / max(1e-9, gt.segments[s]["length_m"] / 1000.0))
@@ -239,6 +320,15 @@ def write_markdown_report(path: Path, report: dict[str, Any], dataset: Path) -> 
     for s, b in ev.get("segments_before_merging", {}).items():
         lines.append(f"| {s} | {b['length_m']} | {b['keyframes']} | {b['odometry_ate_rmse_m']} |"
                      f" {b['odometry_ate_percent_of_length']} |")
+    if ev.get("time_to_merge_s"):
+        lines += ["", "## Time to merge (sensor seconds from 50 m of road another robot mapped to the first",
+                  "global_pose in the shared map frame; none: not while the robot drove)", ""]
+        lines += [f"- {r}: {'none' if v is None else f'{v} s'}" for r, v in ev["time_to_merge_s"].items()]
+    if ev.get("scans_without_imu"):
+        lines += ["", f"Scans processed without their IMU samples: {ev['scans_without_imu']}"]
+    if "failures" in ev:
+        lines += ["", "## Verdict", ""]
+        lines += [f"- MISSED: {f}" for f in ev["failures"]] or ["- every target met"]
     if ev.get("delivery"):
         t = ev["delivery"]["_total"]
         lines += ["", f"Delivery: agents sent {t['sent']} keyframes, the server holds {t['held_by_server']} "

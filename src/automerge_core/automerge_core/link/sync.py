@@ -182,6 +182,11 @@ class SensorSync:
     def waiting_scans(self) -> int:
         return len(self._scans)
 
+    @property
+    def last_imu_arrival_s(self) -> float | None:
+        """Wall time of the latest IMU arrival (None offline or before the first)."""
+        return self._last_imu_arrival_s
+
     def lag_s(self, now_s: float) -> float:
         """Seconds the agent is behind its sensor: the age now of the oldest scan not yet
         processed (the last one released, when none waits), less the smallest latency seen

@@ -99,8 +99,8 @@ def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Pa
         procs.append(ProcessSpec(name=seg, command="automerge_agent", namespace=f"/{seg}", role="service",
                                  params_file=str(config_dir / "agent.yaml"), start_after_s=start - 1.0,
                                  remap=dict(LOSSY_REMAP) if lossy_link > 0 else {},
-                                 # a replay delivers every IMU sample: wait for them, however loaded
-                                 params={"sensors_reliable": True, "idle_flush_s": 30.0, "imu_sync_wait_s": 5.0,
+                                 # a replay: read reliably (nothing lost, never shed), as offline
+                                 params={"sensors_reliable": True, "idle_flush_s": 30.0,
                                          # one KISS-ICP thread each: several agents share two cores
                                          "odometry.max_num_threads": 1}))
         procs.append(ProcessSpec(name=f"{seg}_player", command="automerge_player", namespace=f"/{seg}",
@@ -120,7 +120,7 @@ def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Pa
 
 
 def run(args: argparse.Namespace) -> int:
-    from automerge_core.eval.evaluate import evaluate_run, write_markdown_report
+    from automerge_core.eval.evaluate import evaluate_run, judge, write_markdown_report
     from automerge_core.sim import load_ground_truth
 
     if not 0.0 <= args.lossy_link < 1.0:
@@ -140,7 +140,8 @@ def run(args: argparse.Namespace) -> int:
     t1 = time.monotonic()
     Launcher(scenario, log_dir=out / "logs").run()
     t_run = time.monotonic() - t1
-    evaluation = evaluate_run(out, gt)
+    evaluation = evaluate_run(out, gt, rate=args.rate)
+    evaluation["failures"] = judge(evaluation)
     evaluation["timings_s"] = {"simulation": round(t_sim, 1), "ros_run": round(t_run, 1),
                                "total": round(time.monotonic() - t0, 1)}
     report_path = out / "report.json"
@@ -157,7 +158,16 @@ def run(args: argparse.Namespace) -> int:
         print(f"  keyframes:         {t['sent']} sent, {t['held_by_server']} held by the server, "
               f"{t['lost']} lost, {t['resent']} re-sent")
     for k, c in evaluation.get("clusters_ate", {}).items():
-        print(f"  cluster {k}: keyframe ATE {c.get('ate_rmse_m')} m, global_pose ATE {c.get('global_pose_ate_rmse_m')} m")
+        print(f"  cluster {k}: keyframe ATE {c.get('ate_rmse_m')} m, global path ATE "
+              f"{c.get('global_path_ate_rmse_m')} m, live global_pose ATE {c.get('global_pose_live_ate_rmse_m')} m")
+    print(f"  time to merge:     {evaluation.get('time_to_merge_s')} (sensor s)")
+    print(f"  scans without IMU: {evaluation.get('scans_without_imu')}")
     print(f"  report:            {out / 'report.md'}")
     print(f"  plots:             {out / 'plots'}")
+    if evaluation["failures"]:
+        print("\nThe demo MISSED its targets:")
+        for f in evaluation["failures"]:
+            print(f"  - {f}")
+        return 1
+    print("  every target met")
     return 0
