@@ -9,6 +9,7 @@ import pytest
 rclpy = pytest.importorskip("rclpy")
 
 from rclpy.node import Node  # noqa: E402
+from rclpy.exceptions import InvalidParameterTypeException  # noqa: E402
 from rclpy.parameter import Parameter  # noqa: E402
 
 from automerge_core.errors import ConfigError  # noqa: E402
@@ -63,6 +64,6 @@ def test_unknown_parameter_is_an_error(ros) -> None:
 
 def test_wrong_type_is_an_error(ros) -> None:
     node = _node({"inner.spacing_m": "far"})
-    with pytest.raises(Exception):  # rclpy rejects the type against the declared default
+    with pytest.raises(InvalidParameterTypeException):  # rclpy rejects the type against the declared default
         declare_config(node, Outer)
     node.destroy_node()

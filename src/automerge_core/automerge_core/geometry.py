@@ -7,6 +7,7 @@ Conventions: ``T_a_b`` maps points from frame b into frame a
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 from scipy.spatial.transform import Rotation
 
 __all__ = [
@@ -21,8 +22,8 @@ __all__ = [
 ]
 
 
-def make_T(R: np.ndarray | None = None, t: np.ndarray | None = None) -> np.ndarray:
-    """4x4 transform from a 3x3 rotation and a translation."""
+def make_T(R: np.ndarray | None = None, t: ArrayLike | None = None) -> np.ndarray:
+    """4x4 transform from a 3x3 rotation and a translation (any array-like of 3 numbers)."""
     T = np.eye(4)
     if R is not None:
         T[:3, :3] = R

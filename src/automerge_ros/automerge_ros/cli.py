@@ -12,7 +12,8 @@ __all__ = ["SUBCOMMANDS", "main"]
 
 SUBCOMMANDS: dict[str, tuple[str, str]] = {
     **OFFLINE,
-    "demo": ("automerge_ros.launch.demo", "run the end-to-end demo: simulated city, agents and server as ROS 2 processes"),
+    "demo": ("automerge_ros.launch.demo",
+             "run the end-to-end demo: simulated city, agents and server as ROS 2 processes"),
     "launch": ("automerge_ros.launch.command", "start the ROS 2 processes of a scenario file and stop them cleanly"),
 }
 

@@ -18,6 +18,7 @@ Channels (agent side -> server side): /lossy/descriptors -> /automerge/descripto
 
 from __future__ import annotations
 
+import functools
 import sys
 import time
 
@@ -65,7 +66,7 @@ class FaultRelay(Node):
         for name, msg_type, agent_side, server_side, upstream, profile in _CHANNELS:
             src, dst = (agent_side, server_side) if upstream else (server_side, agent_side)
             ch = self.channels[name] = _Channel(self.create_publisher(msg_type, dst, profile).publish)
-            self.create_subscription(msg_type, src, lambda msg, ch=ch: self._on_msg(ch, msg), profile)
+            self.create_subscription(msg_type, src, functools.partial(self._on_msg, ch), profile)
         self.pub_diag = self.create_publisher(DiagnosticArray, "~/diagnostics", 10)
         self.create_timer(0.25, self._on_timer)
         self.get_logger().info(f"relaying with drop {self.drop_prob:.0%}, duplicates {self.duplicate_prob:.0%}, "

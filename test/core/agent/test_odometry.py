@@ -94,9 +94,11 @@ def _pitch_deg(R: np.ndarray) -> float:
 _MOUNT_PITCH = Rotation.from_euler("y", 3.0, degrees=True).as_matrix()  # T_level_tilted
 
 
-def _run_tilted_mount(kitti00, gravity: GravityConfig, R_imu_sensor: np.ndarray = np.eye(3)) -> np.ndarray:
+def _run_tilted_mount(kitti00, gravity: GravityConfig, R_imu_sensor: np.ndarray | None = None) -> np.ndarray:
     """Last chain pose of the KITTI scans seen by a sensor mounted pitched by 3 deg, with
-    IMU samples of the true motion (in an IMU frame turned by ``R_imu_sensor``)."""
+    IMU samples of the true motion (in an IMU frame turned by ``R_imu_sensor``, default none)."""
+    if R_imu_sensor is None:
+        R_imu_sensor = np.eye(3)
     rng = np.random.default_rng(2)
     M = _MOUNT_PITCH
     # specific force of the true motion: world acceleration (of a quadratic fit to the

@@ -13,7 +13,7 @@ from automerge_core.descriptor import (
 from automerge_core.descriptor.scancontext import ScanContext, distance, distances
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import rot_z
-from automerge_core.testing.descriptor_synth import rotate, synthetic_set, town
+from automerge_core.testing.descriptor_synth import rotate, town
 
 
 def test_registry_names_and_errors() -> None:

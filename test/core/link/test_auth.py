@@ -26,7 +26,8 @@ def test_tag_verifies_and_any_change_breaks_it(tmp_path):
     assert not verify_tag(keys["robot2"], tag, **_fields())
     desc = _fields()["descriptor"].copy()
     desc[5] = np.nextafter(desc[5], np.float32(2))  # one ulp
-    changes = [{"agent_id": "robot2"}, {"segment_id": "robot1#3"}, {"index": 8}, {"stamp_ns": 1_700_000_000_123_456_790},
+    changes = [{"agent_id": "robot2"}, {"segment_id": "robot1#3"}, {"index": 8},
+               {"stamp_ns": 1_700_000_000_123_456_790},
                {"pose": (1.0, -2.0, 0.5000001, 0.0, 0.0, 0.3826834, 0.9238795)}, {"distance_m": 35.5},
                {"model": "fused"}, {"descriptor": desc}, {"yaw_hint_rad": 0.26}]
     for change in changes:

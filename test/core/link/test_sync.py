@@ -206,8 +206,9 @@ def test_shedding_skips_every_other_scan_while_lagging_and_never_an_imu() -> Non
         out += sync.pop(t, max_scans=1)
         t += 0.01
     kept = [x for x in out if isinstance(x, Scan)]
+    last_ns = scans[-1][1].stamp_ns + 99_000_000
     assert [x.stamp_ns for x in out if isinstance(x, ImuSample)] == [m.stamp_ns for _, m in imus
-                                                                       if m.stamp_ns <= scans[-1][1].stamp_ns + 99_000_000]
+                                                                       if m.stamp_ns <= last_ns]
     assert sync.stats["scans_shed"] == 100 - len(kept) >= 40
     gaps = np.diff([s.stamp_ns for s in kept]) * 1e-9
     assert gaps.max() <= 0.2 + 1e-9  # whole scans skipped, never two in a row

@@ -54,6 +54,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -61,6 +62,9 @@ from scipy.spatial.transform import Rotation
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T, transform_points
 from automerge_core.types import ImuSample, Scan
+
+if TYPE_CHECKING:
+    from kiss_icp.kiss_icp import KissICP  # imported when first used (_new_kiss)
 
 __all__ = [
     "OdometryConfig",
@@ -259,8 +263,8 @@ def fit_ground_normal(
 
     Points in a horizontal ring around the sensor are projected on the prior up
     direction; the lowest band is fitted by least squares, twice with a
-    narrowing band (on at most ``max_points`` points, strided). None when too few points support a plane or it tilts more
-    than ``max_tilt_deg`` from the prior.
+    narrowing band (on at most ``max_points`` points, strided). None when too few points
+    support a plane or it tilts more than ``max_tilt_deg`` from the prior.
     """
     up = up_prior / np.linalg.norm(up_prior)
     if len(points) > max_points:
@@ -362,12 +366,11 @@ class Odometry:
         self._last_imu_ns: int | None = None
         self.T_odom_sensor = np.eye(4)
         self.stats: dict[str, int] = {"gyro_tilts": 0, "imu_corrections": 0, "ground_corrections": 0, "failures": 0}
-        self._kiss = None
         self.gyro_bias_radps = np.zeros(3)  # estimated by the tilt loop; a property of the IMU, kept over resets
         self._reset_state()
 
     # ------------------------------------------------------------------ state
-    def _new_kiss(self):
+    def _new_kiss(self) -> KissICP:
         from kiss_icp.config import KISSConfig
         from kiss_icp.kiss_icp import KissICP
 
@@ -386,7 +389,7 @@ class Odometry:
         return KissICP(kc)
 
     def _reset_state(self) -> None:
-        self._kiss = self._new_kiss()
+        self._kiss: KissICP = self._new_kiss()
         self._kiss_prev = np.eye(4)
         self._prev_stamp_ns: int | None = None
         self._frame_dt_s: float | None = None

@@ -17,11 +17,15 @@ import logging
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING, TypedDict
 
 import numpy as np
 
 from automerge_core.errors import InputError
 from automerge_core.geometry import inv_T
+
+if TYPE_CHECKING:
+    from scipy.spatial import cKDTree
 
 __all__ = [
     "SubmapConfig",
@@ -70,7 +74,15 @@ class SubmapConfig:
 # without an IMU) on the simulated VLP-16 drives: its sub-maps are blurred the way the
 # agent's were before the gyro carried the tilt (bench/eval_place_agent.py; the measured
 # drift: docs/results.md, "Place recognition on the agent's sub-maps").
-ODOMETRY_DRIFT = {"drift_tilt_deg": 1.0, "drift_yaw_deg": 0.5, "drift_z_m": 0.4}
+class DriftFields(TypedDict):
+    """The drift fields of :class:`SubmapConfig` (``SubmapConfig(**drift)``)."""
+
+    drift_tilt_deg: float
+    drift_yaw_deg: float
+    drift_z_m: float
+
+
+ODOMETRY_DRIFT: DriftFields = {"drift_tilt_deg": 1.0, "drift_yaw_deg": 0.5, "drift_z_m": 0.4}
 
 
 def _drift_poses(path_m: np.ndarray, cfg: SubmapConfig,
@@ -121,7 +133,7 @@ class SegmentMap:
     points_world: np.ndarray  # (M, 3) float32
     T_world_keyframe: np.ndarray  # (K, 4, 4)
     radius_m: float
-    _tree: object = field(default=None, repr=False)
+    _tree: cKDTree = field(init=False, repr=False)  # of the points' x, y: built by __post_init__
 
     def __post_init__(self) -> None:
         from scipy.spatial import cKDTree
@@ -168,7 +180,7 @@ class SubmapSet:
         for i, s in enumerate(self.segments):
             arrays[f"points_{i}"] = s.points_world
             arrays[f"T_{i}"] = s.T_world_keyframe
-        np.savez(path, **arrays)
+        np.savez(path, allow_pickle=True, **arrays)  # numpy's default, named: no array of **arrays can be it
 
     @classmethod
     def load(cls, path: str | Path) -> SubmapSet:

@@ -18,6 +18,7 @@ on real KITTI scans, where a scan's positives are the other scans of its sequenc
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 from collections.abc import Callable, Sequence
@@ -66,6 +67,11 @@ class Embedder:
         self.name, self.encode, self.score = name, encode, score
 
 
+def _stacked(compute: Callable[[np.ndarray], np.ndarray]) -> Callable[[list[np.ndarray]], np.ndarray]:
+    """An encoder of a list of clouds: ``compute`` of each, stacked."""
+    return lambda clouds: np.stack([compute(x) for x in clouds])
+
+
 def make_embedders(names: Sequence[str], weights: str | Path | None = None) -> list[Embedder]:
     """Embedders for registry names; the network names share one model (one forward pass)."""
     from automerge_core.descriptor import default_weights_path, get_descriptor
@@ -89,17 +95,17 @@ def make_embedders(names: Sequence[str], weights: str | Path | None = None) -> l
         shared["encode_all"] = encode_all
     for name in names:
         if name in nets:
-            out.append(Embedder(name, lambda c, b=name: shared["encode_all"](c, b),
+            out.append(Embedder(name, functools.partial(shared["encode_all"], branch=name),
                                 lambda q, db: db @ q))
         elif name == "scancontext":
             from automerge_core.descriptor.scancontext import ScanContext, distances
 
             sc = ScanContext()
-            out.append(Embedder(name, lambda c: np.stack([sc.matrix(x) for x in c]),
+            out.append(Embedder(name, _stacked(sc.matrix),
                                 lambda q, db: 1.0 - distances(q, db)[0]))
         else:
             d = get_descriptor(name)
-            out.append(Embedder(name, lambda c, d=d: np.stack([d.compute(x) for x in c]),
+            out.append(Embedder(name, _stacked(d.compute),
                                 lambda q, db: db @ q))
     return out
 
@@ -124,7 +130,8 @@ def retrieval_metrics(scores: np.ndarray, correct: np.ndarray, max_n: int) -> di
     precision = tp / np.maximum(tp + fp, 1)
     recall = tp / n_pos
     f1 = 2 * precision * recall / np.maximum(precision + recall, 1e-12)
-    keep = np.unique(np.linspace(0, len(srt) - 1, min(len(srt), 200)).astype(int)) if len(srt) else []
+    keep: np.ndarray | list[int] = (
+        np.unique(np.linspace(0, len(srt) - 1, min(len(srt), 200)).astype(int)) if len(srt) else [])
     return {
         "num_queries": int(len(scores)),
         "num_with_positive": int(has_pos.sum()),

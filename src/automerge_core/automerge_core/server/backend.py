@@ -36,12 +36,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from automerge_core.server.clustering import connected_components
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T, make_T
+
+if TYPE_CHECKING:
+    import gtsam
 
 __all__ = ["BackendConfig", "ClosureFactor", "ClusterSolution", "PoseGraphBackend",
            "closure_residual_m", "fit_T_map_odom"]
@@ -138,7 +142,8 @@ def _ungauged(anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFa
     def node(seg: str) -> str:
         return "\0" + group_of[seg] if seg in group_of else seg  # "\0": a group, sorted last
 
-    links, tied = {}, set()
+    links: dict[tuple[str, str], float] = {}
+    tied: set[str] = set()
     for c in closures:
         if c.seg_a in fixed or c.seg_b in fixed:
             tied.update(node(s) for s in (c.seg_a, c.seg_b) if s not in fixed)
@@ -151,6 +156,10 @@ def _ungauged(anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFa
 
 
 class _State:
+    # set by PoseGraphBackend.solve before it keeps the state (never read before)
+    isam: gtsam.ISAM2
+    estimate: gtsam.Values
+
     def __init__(self) -> None:
         self.slots: dict[str, int] = {}
         self.n: dict[str, int] = {}
@@ -158,8 +167,6 @@ class _State:
         self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
         self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
         self.group_slots: dict[str, int] = {}
-        self.isam = None
-        self.estimate = None
 
 
 class PoseGraphBackend:
@@ -247,19 +254,20 @@ class PoseGraphBackend:
         def add_closure(graph, st: _State, c: ClosureFactor) -> None:
             a, b = c.seg_a, c.seg_b
             ga, gb = group_of.get(a), group_of.get(b)
-            if ga is not None or gb is not None:
-                if b not in fixed and gb is None:  # group - free: T_map_b = G P_a T_a_b
+            if ga is not None and gb is None:
+                if b not in fixed:  # group - free: T_map_b = G P_a T_a_b
                     graph.add(gtsam.BetweenFactorPose3(
                         self._group_key(st, ga), self._key(st.slots[b], c.idx_b),
                         gtsam.Pose3(groups[ga][a][c.idx_a] @ c.T_a_b), closure_noise))
-                elif a not in fixed and ga is None:  # free - group: T_map_a = G P_b T_a_b^-1
-                    graph.add(gtsam.BetweenFactorPose3(
-                        self._group_key(st, gb), self._key(st.slots[a], c.idx_a),
-                        gtsam.Pose3(groups[gb][b][c.idx_b] @ inv_T(c.T_a_b)), closure_noise))
-                elif gb is None:  # group - fixed: F_b = G P_a T_a_b
+                else:  # group - fixed: F_b = G P_a T_a_b
                     Q = groups[ga][a][c.idx_a] @ c.T_a_b
                     graph.add(gtsam.PriorFactorPose3(self._group_key(st, ga),
                                                      gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(Q)), carried_noise(Q)))
+            elif gb is not None:
+                if a not in fixed and ga is None:  # free - group: T_map_a = G P_b T_a_b^-1
+                    graph.add(gtsam.BetweenFactorPose3(
+                        self._group_key(st, gb), self._key(st.slots[a], c.idx_a),
+                        gtsam.Pose3(groups[gb][b][c.idx_b] @ inv_T(c.T_a_b)), closure_noise))
                 else:  # fixed or group - group: G_b P_b = G_a P_a T_a_b (G_a = I when fixed)
                     Pb = groups[gb][b][c.idx_b]
                     Pa = fixed[a][c.idx_a] if ga is None else groups[ga][a][c.idx_a]
@@ -281,7 +289,7 @@ class PoseGraphBackend:
                                                    self._key(st.slots[b], c.idx_b),
                                                    gtsam.Pose3(c.T_a_b), closure_noise))
 
-        if incremental:
+        if st is not None and incremental:  # (incremental implies a kept state)
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             for s, T in odom.items():

@@ -112,8 +112,9 @@ class OverlapHypothesis:
     """A sequence-matched, edge-consistent set of keyframe matches of a pair.
 
     idx_a, idx_b: (K,) keyframe indices (sorted by idx_a); costs: (K,) their
-    sequence costs; zones: (K,) their k-means zone (0 = lowest cost); length_m: path length spanned (the smaller of the two
-    segments' spans); feature_distance: mean cost of the matches.
+    sequence costs; zones: (K,) their k-means zone (0 = lowest cost); length_m: path
+    length spanned (the smaller of the two segments' spans); feature_distance: mean
+    cost of the matches.
     """
 
     seg_a: str

@@ -14,7 +14,8 @@ def town(seed: int, *, num_buildings: int = 30, extent_m: float = 60.0) -> np.nd
     ground = np.column_stack([rng.uniform(-extent_m, extent_m, (2, 6000)).T, np.full(6000, -1.8)])
     parts = [ground]
     for _ in range(num_buildings):
-        parts.append(_box(rng, *rng.uniform(-extent_m, extent_m, 2), -1.8))
+        cx, cy = rng.uniform(-extent_m, extent_m, 2)
+        parts.append(_box(rng, cx, cy, -1.8))
     return np.concatenate(parts)
 
 

@@ -12,7 +12,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", type=Path, help="scenario YAML file (see config/scenarios/)")
     parser.add_argument("--log-dir", type=Path, default=None, help="also write each process's output to DIR/<name>.log")
     parser.add_argument("--base-dir", type=Path, default=Path.cwd(),
-                        help="directory that relative params_file paths are resolved against (default: the current one)")
+                        help="directory that relative params_file paths are resolved against "
+                             "(default: the current one)")
 
 
 def run(args: argparse.Namespace) -> int:
