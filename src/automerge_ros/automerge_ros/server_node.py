@@ -142,6 +142,10 @@ class ServerNode(Node):
         self._count_bytes(msg.segment_id, "geometry", len(msg.points.data) + _GEOMETRY_OVERHEAD_B)
         del self._requested[key]
         self._dirty = True
+        if not self._requested:
+            # everything asked for is here: verify now rather than at the next period (a robot
+            # waits for its first correction through this round trip)
+            self._on_timer()
 
     def _count_bytes(self, segment: str, kind: str, n: int) -> None:
         per = self._bytes.setdefault(segment, {"descriptor": 0, "geometry": 0})

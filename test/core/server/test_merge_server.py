@@ -486,3 +486,44 @@ def test_overlaps_beyond_max_verified_per_segment_are_left_unverified_then_forgo
                                          stamp_ns=held_back.stamp_ns + 10**8))
     grown = srv.update()  # the weakest's pair is matched afresh: unverified again, not lost
     assert grown.stats["overlaps_unverified"] == 1 and weakest not in {(o.seg_a, o.seg_b) for o in grown.overlaps}
+
+
+def test_a_growing_overlap_stays_merged_while_its_new_sub_maps_are_on_their_way(offline):
+    """The grown overlap's new verify pairs need sub-maps the server has not got yet: until
+    they come the overlap keeps the verdict it had (interim, never stored), so the cluster
+    does not fall apart and rejoin at every growth step; once they come, the result is the
+    one-shot merge's."""
+    segs, ref = offline
+    srv = MergeServer(ServerConfig())
+    B_half = len(segs["B"].keyframes) // 2
+    first = [kf for n in "AD" for kf in segs[n].keyframes] + segs["B"].keyframes[:B_half]
+    for kf in first:
+        srv.add_keyframe(dataclasses.replace(kf, submap=None))
+    srv.update()
+
+    def answer() -> None:
+        for seg, idx in srv.needed_geometry():
+            srv.add_geometry(seg, idx, segs[seg].keyframes[idx].submap)
+
+    answer()
+    r = srv.update()
+    assert ["A", "B"] in r.clusters
+    for kf in segs["B"].keyframes[B_half:]:  # B grows; its new sub-maps are not answered yet
+        srv.add_keyframe(dataclasses.replace(kf, submap=None))
+    r = srv.update()
+    assert srv.needed_geometry(), "the grown overlap needs new sub-maps: nothing to test"
+    ab = [o for o in r.overlaps if (o.seg_a, o.seg_b) == ("A", "B") and o.accepted]
+    assert ab and all(o.reason.startswith("interim") for o in ab), [(o.status, o.reason) for o in r.overlaps]
+    assert ["A", "B"] in r.clusters  # still merged
+    answer()
+    r = srv.update()
+    assert all(not o.reason.startswith("interim") for o in r.overlaps)
+    for kf in segs["C"].keyframes:
+        srv.add_keyframe(dataclasses.replace(kf, submap=None))
+    for _ in range(3):
+        srv.update()
+        answer()
+    r = srv.update()
+    assert r.clusters == ref.clusters
+    for s in "BC":
+        np.testing.assert_allclose(r.T_map_odom[s], ref.T_map_odom[s], atol=1e-6)

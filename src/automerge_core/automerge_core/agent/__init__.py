@@ -12,6 +12,6 @@ the offline job drive it one message at a time, in the order
 
 from automerge_core._lazy import lazy_exports
 
-__all__ = ["AgentConfig", "AgentPipeline", "DescriptorConfig", "SanityConfig", "StoreConfig",
+__all__ = ["AgentConfig", "AgentPipeline", "DescriptorConfig", "SanityConfig", "SubmapCacheConfig",
            "run_agent_on_bag", "run_agent_on_scans", "segment_name"]
 __getattr__ = lazy_exports(__name__, {name: "pipeline" for name in __all__})

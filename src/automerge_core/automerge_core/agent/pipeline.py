@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.errors import AutoMergeError, ConfigError
-from automerge_core.geometry import rot_z
+from automerge_core.geometry import principal_yaw, rot_z
 from automerge_core.link.segment_ids import segment_index as index_of_segment
 from automerge_core.link.segment_ids import segment_name
 from automerge_core.link.sync import SensorSync, SyncConfig
@@ -47,14 +47,13 @@ from automerge_core.agent.submap import (
     SubmapBuilder,
     SubmapConfig,
     SubmapStore,
-    principal_yaw,
 )
 from automerge_core.types import ImuSample, Keyframe, Scan
 
 __all__ = [
     "AgentConfig",
     "DescriptorConfig",
-    "StoreConfig",
+    "SubmapCacheConfig",
     "SanityConfig",
     "AgentPipeline",
     "run_agent_on_bag",
@@ -78,7 +77,7 @@ class DescriptorConfig:
 
 
 @dataclass
-class StoreConfig:
+class SubmapCacheConfig:
     """Bounded store of the downsampled sub-maps the server may request.
 
     max_entries: keyframes kept (oldest dropped first).
@@ -129,7 +128,7 @@ class AgentConfig:
     keyframe: keyframe spacing (automerge_core.agent.submap.KeyframeConfig).
     submap: dense map and sub-map extraction (SubmapConfig).
     descriptor: descriptor model (DescriptorConfig).
-    store: bounds of the sub-map store (StoreConfig).
+    store: bounds of the cache of sub-maps the server may request (SubmapCacheConfig).
     sanity: input checks (SanityConfig).
     """
 
@@ -138,7 +137,7 @@ class AgentConfig:
     keyframe: KeyframeConfig = field(default_factory=KeyframeConfig)
     submap: SubmapConfig = field(default_factory=SubmapConfig)
     descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
-    store: StoreConfig = field(default_factory=StoreConfig)
+    store: SubmapCacheConfig = field(default_factory=SubmapCacheConfig)
     sanity: SanityConfig = field(default_factory=SanityConfig)
 
     def validate(self) -> None:
@@ -230,7 +229,7 @@ class AgentPipeline:
             reason, cleaned = self._sanitize(scan)
             if reason == "time_jump":
                 out += self._end_segment()
-            if reason:
+            if cleaned is None:  # (a reason given)
                 return self._skip(reason, out)
             if self._break_pending:
                 out += self._end_segment()
@@ -274,7 +273,7 @@ class AgentPipeline:
         t0 = time.perf_counter()
         finals = self._builder.finish()
         self.timings_s["submap"] += time.perf_counter() - t0
-        return self._make_keyframes(finals)
+        return self._make_keyframes(self._builder, finals)
 
     def get_submap(self, segment_id: str, index: int) -> np.ndarray | None:
         """The downsampled sub-map of a keyframe (keyframe frame, float32), or None when not held."""
@@ -324,7 +323,7 @@ class AgentPipeline:
         if n_bad:
             self._count("dropped_nonfinite_points", n_bad)
             pts = pts[finite]
-            if times is not None and len(times) == len(finite):
+            if times is not None and len(times) == finite.size:
                 times = np.asarray(times)[finite]
             if len(pts) < s.min_points:
                 return "nonfinite", None
@@ -357,13 +356,14 @@ class AgentPipeline:
             k += 1
         return k
 
-    def _start_segment(self) -> None:
+    def _start_segment(self) -> SubmapBuilder:
         self._segment_index = self._free_index(self._segment_index)
         self._taken.add(self._segment_index)
-        self._builder = SubmapBuilder(self.config.keyframe, self.config.submap)
+        self._builder = builder = SubmapBuilder(self.config.keyframe, self.config.submap)
         self.segments.append(self.segment_id)
         self.stats["segments"] += 1
         self.distance_m = 0.0
+        return builder
 
     def _end_segment(self, *, reset_odometry: bool = True) -> list[Keyframe]:
         """Close the current segment: pending keyframes out, odometry restarted."""
@@ -373,7 +373,7 @@ class AgentPipeline:
         t0 = time.perf_counter()
         finals = self._builder.finish()
         self.timings_s["submap"] += time.perf_counter() - t0
-        out = self._make_keyframes(finals)
+        out = self._make_keyframes(self._builder, finals)
         self._builder = None
         if reset_odometry:
             self.odometry.reset()
@@ -389,18 +389,17 @@ class AgentPipeline:
             self._count(f"odometry_failure_{res.failure}")
             # the odometry already restarted on this scan: keep that, close the old chain
             out += self._end_segment(reset_odometry=False)
-        if self._builder is None:
-            self._start_segment()
+        builder = self._builder if self._builder is not None else self._start_segment()
         self.T_odom_sensor = res.T_odom_sensor
         self.stats["scans_used"] += 1
         t1 = time.perf_counter()
-        finals = self._builder.add(scan.stamp_ns, res.T_odom_sensor, res.points, res.step_m)
-        self.distance_m = self._builder.distance_m
+        finals = builder.add(scan.stamp_ns, res.T_odom_sensor, res.points, res.step_m)
+        self.distance_m = builder.distance_m
         self.timings_s["submap"] += time.perf_counter() - t1
-        out += self._make_keyframes(finals)
+        out += self._make_keyframes(builder, finals)
         return out
 
-    def _make_keyframes(self, finals) -> list[Keyframe]:
+    def _make_keyframes(self, builder: SubmapBuilder, finals) -> list[Keyframe]:
         out = []
         seg = self.segment_id
         for pk, submap in finals:
@@ -417,7 +416,7 @@ class AgentPipeline:
             finally:
                 self.timings_s["descriptor"] += time.perf_counter() - t0
             t1 = time.perf_counter()
-            wire = self._builder.wire_copy(submap, seed=pk.index)
+            wire = builder.wire_copy(submap, seed=pk.index)
             self.store.put(seg, pk.index, wire)
             kf = Keyframe(
                 segment_id=seg,

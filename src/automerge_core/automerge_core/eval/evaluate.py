@@ -224,10 +224,10 @@ def time_to_merge(timeline: dict[str, Any], gt: Any, *, rate: float = 1.0, road_
             if k is None:
                 continue
             clusters = snapshots[k][1]
-            anchor = frame.rpartition("map_")[2]
-            c = clusters.get(anchor)
-            if c is not None and any(_base(s) == r for s, ci in clusters.items() if ci == c) and \
-                    any(_base(s) != r for s, ci in clusters.items() if ci == c):
+            anchor = frame.rpartition("map_")[2]  # a cluster's frame is named after its smallest segment
+            members = [s for s, c in clusters.items() if c == clusters.get(anchor)]
+            if members and min(members) == anchor and any(_base(s) == r for s in members) and \
+                    any(_base(s) != r for s in members):
                 merged_at = w
                 break
         drove_until = float(wall[-1])

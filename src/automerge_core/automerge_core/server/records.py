@@ -140,7 +140,7 @@ def overlap_records(candidates: list[Candidate], contradicted: dict[int, str],
         elif k in contradicted:
             status, reason, ok = "contradicted", contradicted[k], False
         else:
-            status, reason, ok = "accepted", "", True
+            status, reason, ok = "accepted", v.reason, True  # reason: "" or why it is interim
         fit, rmse = (v.fitness, v.rmse_m) if v is not None else (float("nan"), float("nan"))
         records.append(OverlapRecord(h.seg_a, h.seg_b, h.direction, len(h.idx_a), h.length_m, h.feature_distance,
                                      w if ok else 0.0, c.T_a_b, fit, rmse, ok,

@@ -131,12 +131,12 @@ class Verifier:
         key = _overlap_key(h, pairs)
         cached = self.store.get_registration(key)
         if cached is not None:
-            return Candidate(h, T_rough, Verification.from_dict(cached))
+            return self._verdict(h, T_rough, Verification.from_dict(cached))
         wanted = [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
         missing = [k for k in wanted if k not in self.geometry and k not in self.unavailable]
         if missing:
             self.needed.update(missing)
-            return Candidate(h, T_rough, None)
+            return self._interim(h) or Candidate(h, T_rough, None)
         usable = [(i, j) for i, j in pairs
                   if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
         if not usable:
@@ -152,7 +152,37 @@ class Verifier:
         if not self.keep_geometry:
             self.store.drop_geometry(wanted)
         log.debug("registration %s: %s", key, verification)
+        return self._verdict(h, T_rough, verification)
+
+    def _verdict(self, h: OverlapHypothesis, T_rough: np.ndarray, verification: Verification) -> Candidate:
+        if verification.accepted:  # this overlap's stand-in once it grows (stored: a restart keeps it)
+            key = _accepted_key(h)
+            latest = {"hypothesis": h.to_record(), "verification": verification.to_dict()}
+            if self.store.get_registration(key) != latest:
+                self.store.put_registration(key, latest)
         return Candidate(h, T_rough, verification)
+
+    def _interim(self, h: OverlapHypothesis) -> Candidate | None:
+        """While a grown overlap's new sub-maps are on their way, the same overlap as it was
+        last verified stands in for it (the pair's latest accepted hypothesis in the same
+        direction, over a stretch the grown one covers, with its own matches and
+        verification): its cluster does not fall apart and rejoin at every growth step,
+        which made the robots' corrections jump between map frames. Its factors are its
+        own, so once the grown overlap is verified its factors replace them (the cluster's
+        graph is rebuilt), and the settled result is that of a one-shot merge."""
+        before = self.store.get_registration(_accepted_key(h))
+        if before is None:
+            return None
+        old = OverlapHypothesis.from_record(before["hypothesis"])
+        if not (_spans_overlap(old.idx_a, h.idx_a) and _spans_overlap(old.idx_b, h.idx_b)):
+            return None  # another stretch of the pair
+        v = Verification.from_dict(before["verification"])
+        A, B = self.segments[h.seg_a], self.segments[h.seg_b]
+        T_rough, _ = rough_transform(A.T[old.idx_a], B.T[old.idx_b], old.direction, self.config)
+        return Candidate(old, T_rough, Verification(
+            v.T_a_b, v.fitness, v.rmse_m, True,
+            f"interim: as verified over {len(old.idx_a)} matches; the grown overlap's "
+            f"{len(h.idx_a)} wait for sub-maps"))
 
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
@@ -169,6 +199,15 @@ class Verifier:
             self.store.put_registration(key, hit)
         rmse = float("inf") if hit["rmse_m"] is None else float(hit["rmse_m"])
         return np.asarray(hit["T"]), float(hit["fitness"]), rmse
+
+
+def _accepted_key(h: OverlapHypothesis) -> str:
+    return f"accepted|{h.seg_a}|{h.seg_b}|{h.direction}"
+
+
+def _spans_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two sets of keyframe indices of one segment cover overlapping stretches."""
+    return bool(len(a) and len(b) and min(a.max(), b.max()) >= max(a.min(), b.min()))
 
 
 def verify_heaviest(hyps: list[OverlapHypothesis], weights: list[float],
