@@ -21,7 +21,6 @@ import numpy as np
 
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import inv_T, transform_points
-from automerge_core.geometry import principal_yaw  # noqa: F401 - until agent/pipeline.py imports it from geometry
 
 __all__ = [
     "KeyframeConfig",
