@@ -88,7 +88,8 @@ def summarize(name: str, run_dir: Path, gt, offline_dir: Path | None) -> dict:
         "wrong_merges": ev.get("wrong_merges"),
         "ate_m": {k: c["ate_rmse_m"] for k, c in ev.get("clusters_ate", {}).items()},
         "evo_ate_m": evo_cluster_ate(run_dir, gt, report["clusters"]),
-        "live_global_pose_ate_m": {k: c.get("global_pose_live_ate_rmse_m") for k, c in ev.get("clusters_ate", {}).items()},
+        "live_global_pose_ate_m": {k: c.get("global_pose_live_ate_rmse_m")
+                                   for k, c in ev.get("clusters_ate", {}).items()},
         "scans_without_imu": ev.get("scans_without_imu"),
         "time_to_merge_s": ev.get("time_to_merge_s"),
         "failures": ev.get("failures"),

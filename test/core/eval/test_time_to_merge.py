@@ -54,7 +54,8 @@ def test_never_merged_while_driving_is_none_and_fails_the_demo() -> None:
     poses = [[36.0, 0, "automerge/map_B"], [56.0, 0, "automerge/map_A"]]
     out = time_to_merge(_timeline(poses, clusters), _truth())
     assert out == {"B": None}
-    assert judge({"clusters_match": True, "time_to_merge_s": out}) == ["B: no pose in the shared map frame while it drove"]
+    assert judge({"clusters_match": True, "time_to_merge_s": out}) == [
+        "B: no pose in the shared map frame while it drove"]
 
 
 def test_an_anchor_whose_frame_becomes_shared_counts_from_the_merge() -> None:
