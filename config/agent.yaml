@@ -10,6 +10,7 @@
     sensors_reliable: false      # true for a bag player (nothing lost, keyframes equal `automerge merge`'s)
     points_queue_depth: 50       # best-effort scan queue [messages]
     imu_queue_depth: 1000        # best-effort IMU queue [messages]
+    imu_poll_period_s: 0.05      # IMU samples taken from their queue this often [s], all at once
     idle_flush_s: 3.0            # wall time without a scan or IMU sample [s] before pending sub-maps are sent
     warn_period_s: 5.0           # at most one warning per reason per this many seconds
     sync:                        # scans and IMU merged in stamp order (automerge_core.link.sync)

@@ -37,6 +37,8 @@ class AgentNodeConfig:
     points_queue_depth: best-effort scan queue [messages] (a momentarily slow agent
         catches up instead of losing scans).
     imu_queue_depth: best-effort IMU queue [messages] (200 Hz for 5 s).
+    imu_poll_period_s: IMU samples are taken from their queue this often [s] (0.005-0.5),
+        all at once: one executor wake-up per sample cost a third of a core at 200 Hz.
     idle_flush_s: wall time [s] without a scan or IMU sample after which the scans
         still waiting for IMU samples are processed and the pending sub-maps are sent
         (the stream paused: a bag ended, a driver died); the segment stays open.
@@ -50,6 +52,7 @@ class AgentNodeConfig:
     sensors_reliable: bool = False
     points_queue_depth: int = 50
     imu_queue_depth: int = 1000
+    imu_poll_period_s: float = 0.05
     idle_flush_s: float = 3.0
     warn_period_s: float = 5.0
     sync: SyncConfig = field(default_factory=SyncConfig)
@@ -59,6 +62,8 @@ class AgentNodeConfig:
     def validate(self) -> None:
         if self.points_queue_depth < 1 or self.imu_queue_depth < 1:
             raise ConfigError("points_queue_depth and imu_queue_depth must be >= 1")
+        if not 0.005 <= self.imu_poll_period_s <= 0.5:
+            raise ConfigError("imu_poll_period_s must be in [0.005, 0.5] s")
         if self.idle_flush_s <= 0 or self.warn_period_s < 0:
             raise ConfigError("idle_flush_s > 0 and warn_period_s >= 0 required")
         self.sync.validate()

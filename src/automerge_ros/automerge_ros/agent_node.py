@@ -127,9 +127,15 @@ class AgentNode(Node):
         self.create_subscription(PointCloud2, "points", self._on_points,
                                  qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.points_queue_depth),
                                  callback_group=scans)
-        self._imu_sub = self.create_subscription(
-            Imu, "imu", self._on_imu, qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.imu_queue_depth),
-            callback_group=MutuallyExclusiveCallbackGroup())
+        # IMU samples are polled, not delivered one callback each: at 200-400 Hz every delivery
+        # woke the executor, whose Python wait loop then took a third of a core per agent.
+        # The subscription lives on a helper node that no executor spins (same context, same
+        # namespace and remappings), and a 20 Hz timer takes what queued (imu_poll_period_s).
+        self._imu_node = rclpy.create_node(f"{self.get_name()}_imu", namespace=self.get_namespace(),
+                                           context=self.context, start_parameter_services=False)
+        self._imu_sub = self._imu_node.create_subscription(
+            Imu, "imu", lambda _msg: None, qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.imu_queue_depth))
+        self.create_timer(p.imu_poll_period_s, self._poll_imu, callback_group=MutuallyExclusiveCallbackGroup())
         self.create_subscription(AgentCorrection, "automerge/correction", self._on_correction, qos.CORRECTIONS,
                                  callback_group=control)
         self.create_subscription(KeyframeGeometryRequest, "/automerge/geometry_requests", self._on_geometry_request,
@@ -182,13 +188,15 @@ class AgentNode(Node):
         self._last_scan_wall, self._flushed = now, False
         self._drain()
 
-    def _on_imu(self, msg: Imu) -> None:
+    def _poll_imu(self) -> None:
         samples = []
-        for m in [msg, *self._take_queued_imu()]:
+        for m in self._take_queued_imu():
             try:
                 samples.append(imu_to_sample(m))
             except (InputError, ValueError) as exc:
                 self._reject("malformed_imu", str(exc))
+        if not samples:
+            return
         now = time.monotonic()
         with self._sync_lock:
             for sample in samples:
@@ -197,23 +205,17 @@ class AgentNode(Node):
         if waiting:
             self._wake_scans.trigger()
 
-    def _take_queued_imu(self, limit: int = 2000) -> list[Imu]:
-        """The IMU messages already queued behind this one, taken in one go. rclpy's executor
-        takes one message per subscription per round, and each round costs about a
-        millisecond of Python: at 200 Hz, with several agents on a loaded machine, the IMU
-        fell tens of seconds behind its scans (the executor's own take, as it does it; this
-        subscription's callback group is exclusive, so no other thread takes from it)."""
+    def _take_queued_imu(self, limit: int = 20_000) -> list[Imu]:
+        """The IMU messages queued since the last poll (rclpy's own take, as its executor
+        does it; only this timer's exclusive callback group takes from the subscription)."""
         out: list[Imu] = []
         sub = self._imu_sub
-        try:
-            with sub.handle:
-                while len(out) < limit:
-                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
-                    if taken is None:
-                        break
-                    out.append(taken[0])
-        except Exception as exc:  # an rclpy without this handle API: one message per callback
-            self._warn("imu_batch", f"cannot take queued IMU messages in one go: {exc}")
+        with sub.handle:
+            while len(out) < limit:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                if taken is None:
+                    break
+                out.append(taken[0])
         return out
 
     def _drain(self, force: bool = False) -> None:
@@ -450,6 +452,10 @@ class AgentNode(Node):
                     rclpy.spin_once(self, timeout_sec=0.1)
         except Exception as exc:  # stopping must never hang or trace back
             self.get_logger().error(f"could not send the unfinished keyframes: {exc}")
+
+    def destroy_node(self) -> None:
+        self._imu_node.destroy_node()
+        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
