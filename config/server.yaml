@@ -8,7 +8,7 @@
     # -- the node's own (ServerNodeConfig) --
     store_path: ""                    # SQLite keyframe store; empty: in memory (a restart loses all)
     out_dir: results/server           # where /automerge/save_results writes by default
-    update_period_s: 2.0              # server updates (corrections, status, acks) [s]
+    update_period_s: 1.0              # server updates (corrections, status, acks) [s]
     geometry_request_timeout_s: 5.0   # an unanswered geometry request is sent again [s]
     map_frame_prefix: automerge/map_  # a cluster's map frame: this + its anchor segment's id
     map_period_s: 10.0                # /automerge/merged_map period [s] while subscribed; 0: never

@@ -77,7 +77,9 @@ class ServerNodeConfig:
     store_path: SQLite file of the keyframe store; empty: in memory (a restart
         loses everything).
     out_dir: where /automerge/save_results writes the offline outputs by default.
-    update_period_s: period [s] of the server's updates (corrections, status, acks).
+    update_period_s: period [s] of the server's updates (corrections, status, acks); an
+        update also runs as soon as the sub-maps it asked for are in. A robot waits for its
+        first correction through about one period after its keyframes arrive.
     geometry_request_timeout_s: a geometry request unanswered this long [s] is sent again.
     map_frame_prefix: a cluster's map frame is this plus its anchor segment's id.
     map_period_s: period [s] of /automerge/merged_map (only while subscribed); 0: never.
@@ -85,7 +87,7 @@ class ServerNodeConfig:
 
     store_path: str = ""
     out_dir: str = "results/server"
-    update_period_s: float = 2.0
+    update_period_s: float = 1.0
     geometry_request_timeout_s: float = 5.0
     map_frame_prefix: str = "automerge/map_"
     map_period_s: float = 10.0

@@ -24,6 +24,7 @@ from __future__ import annotations
 import json
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -92,6 +93,10 @@ class ServerNode(Node):
         self._dirty = True
         self._rejected: dict[str, int] = {}  # node-level rejections by reason
         self._bytes: dict[str, dict[str, int]] = {}  # segment -> bytes received per kind
+        # for the report's timeline (bounded: one float per keyframe, the last 10,000 updates)
+        self._arrived: dict[str, dict[int, float]] = {}
+        self._overlap_events: dict[str, dict] = {}
+        self._update_s: deque[float] = deque(maxlen=10_000)
         self.result = None
         self.get_logger().info(
             f"merge server up (store: {self.store_path or 'in memory'}; "
@@ -123,6 +128,7 @@ class ServerNode(Node):
         before = self.server.stats.get("duplicates", 0)
         if self.server.add_keyframe(kf):
             self._count_bytes(kf.segment_id, "descriptor", 4 * len(msg.descriptor) + _DESCRIPTOR_OVERHEAD_B)
+            self._arrived.setdefault(kf.segment_id, {})[int(kf.index)] = time.time()
             self._dirty = True
         elif self.server.stats.get("duplicates", 0) == before:  # a duplicate is a re-send, not an error
             self.get_logger().warn(f"rejected keyframe {kf.segment_id}:{kf.index} from {msg.agent_id!r}",
@@ -170,11 +176,32 @@ class ServerNode(Node):
     def _on_timer(self) -> None:
         if self._dirty:
             self._dirty = False
+            t0 = time.perf_counter()
             self.result = self.server.update()
+            self._update_s.append(time.perf_counter() - t0)
+            self._note_overlaps()
             self._publish_corrections()
             self._publish_status()
         self._request_geometry()  # after the update: it names what is needed (also right after a restart)
         self._publish_acks()  # every tick, also unchanged: an agent re-sends only against a fresh ack
+
+    def _note_overlaps(self) -> None:
+        """When each overlap was first hypothesised and first accepted (wall s), and with how
+        many matches: where a robot's time to merge goes (the demo's report)."""
+        now = time.time()
+        for o, h in zip(self.result.overlaps, self.result.matches):
+            ev = self._overlap_events.setdefault(f"{o.seg_a}|{o.seg_b}|{o.direction}", {"seen_wall_s": now})
+            if o.accepted and "accepted_wall_s" not in ev:
+                ev.update(accepted_wall_s=now, accepted_matches=o.num_matches, accepted_length_m=round(o.length_m, 1),
+                          last_keyframe=[int(h.idx_a.max()), int(h.idx_b.max())])
+
+    def timeline(self) -> dict:
+        """Keyframe arrivals, overlap events and update durations, for the report."""
+        d = np.array(self._update_s) if self._update_s else np.zeros(1)
+        return {"keyframe_arrival_wall_s": {s: [a[i] for i in sorted(a)] for s, a in self._arrived.items()},
+                "overlaps": self._overlap_events,
+                "updates": {"count": len(self._update_s), "p50_s": round(float(np.median(d)), 3),
+                            "p95_s": round(float(np.percentile(d, 95)), 3), "max_s": round(float(d.max()), 3)}}
 
     def _publish_acks(self) -> None:
         by_agent: dict[str, list[str]] = {}
@@ -266,6 +293,7 @@ class ServerNode(Node):
             self.result = self.server.update()
             outputs = build_outputs(self.server, self.result)
             outputs.extra["bytes_received"] = self._bytes
+            outputs.extra["timeline"] = self.timeline()
             outputs.extra["descriptors_rejected_by_node"] = dict(self._rejected)
             write_outputs(outputs, out)
             response.success, response.message, response.out_dir = True, "written", str(out)

@@ -186,14 +186,21 @@ def _live_pose_files(out_dir: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def time_to_merge(timeline: dict[str, Any], gt: Any, *, rate: float = 1.0, road_m: float = 50.0,
-                  near_m: float = 10.0) -> dict[str, float | None]:
+                  near_m: float = 10.0, server: dict[str, Any] | None = None,
+                  breakdown: dict[str, dict[str, float | None]] | None = None) -> dict[str, float | None]:
     """Per robot: seconds of its sensor time from having driven ``road_m`` of road another
     robot had already mapped (its true positions within ``near_m`` of that robot's, passed
     earlier in wall time) to its first global_pose in a map frame it shares with another
     robot (per the clusters the server reported at the pose's arrival); None if that never
     came while it drove. Negative: merged before ``road_m`` of shared road. Robots that
     never drive ``road_m`` of mapped road are left out. ``timeline``: the recorder's
-    (status.json); the replay ``rate`` maps wall to sensor time."""
+    (status.json); the replay ``rate`` maps wall to sensor time.
+
+    With the server's timeline (report.json "timeline") and a ``breakdown`` dict, where the
+    time went is filled in per robot, in seconds: until the server held the last keyframe
+    of the overlap that merged it first (sub-map extraction, sequence window, matches
+    needed), until it accepted it (update period, geometry round trip, verification),
+    until the robot's first shared pose (correction delivery)."""
     from scipy.spatial import cKDTree
 
     first = timeline.get("first_scan", {})
@@ -232,7 +239,33 @@ def time_to_merge(timeline: dict[str, Any], gt: Any, *, rate: float = 1.0, road_
                 break
         drove_until = float(wall[-1])
         out[r] = None if merged_at is None or merged_at > drove_until else round((merged_at - t50) * rate, 1)
+        if server is not None and breakdown is not None:
+            breakdown[r] = _merge_breakdown(r, t50, merged_at, server, rate)
     return out
+
+
+def _merge_breakdown(robot: str, t50: float, merged_at: float | None, server: dict[str, Any],
+                     rate: float) -> dict[str, float | None]:
+    """Where a robot's time to merge went (see time_to_merge), from the first accepted overlap
+    between one of its segments and another robot's."""
+    events = [(ev["accepted_wall_s"], key, ev) for key, ev in server.get("overlaps", {}).items()
+              if "accepted_wall_s" in ev and (_base(key.split("|")[0]) == robot) != (_base(key.split("|")[1]) == robot)]
+    if not events:
+        return {}
+    accepted, key, ev = min(events)
+    a, b, _ = key.split("|")
+    arrivals = server.get("keyframe_arrival_wall_s", {})
+    last = ev.get("last_keyframe", [None, None])
+    held = [arrivals.get(s, [])[i] for s, i in ((a, last[0]), (b, last[1]))
+            if i is not None and i < len(arrivals.get(s, []))]
+    held_at = max(held) if held else None
+
+    def span(t0: float | None, t1: float | None) -> float | None:
+        return None if t0 is None or t1 is None else round((t1 - t0) * rate, 1)
+
+    return {"overlap": key, "matches": ev.get("accepted_matches"),
+            "until_keyframes_held_s": span(t50, held_at), "until_accepted_s": span(held_at, accepted),
+            "until_shared_pose_s": span(accepted, merged_at)}
 
 
 def judge(evaluation: dict[str, Any], *, max_ate_m: float = 1.0) -> list[str]:
@@ -285,7 +318,11 @@ def evaluate_run(out_dir: Path, gt: Any, *, rate: float = 1.0) -> dict[str, Any]
     result["scans_without_imu"] = {a: int(c.get("scans_without_imu", c.get("imu_sync_timeouts", 0)))
                                    for a, c in sorted(agents.items())}
     result["lag_s_final"] = {a: c.get("lag_s") for a, c in sorted(agents.items())}
-    result["time_to_merge_s"] = time_to_merge(status.get("timeline", {}), gt, rate=rate)
+    breakdown: dict[str, dict[str, float | None]] = {}
+    result["time_to_merge_s"] = time_to_merge(status.get("timeline", {}), gt, rate=rate,
+                                              server=outputs.extra.get("timeline"), breakdown=breakdown)
+    result["time_to_merge_breakdown_s"] = breakdown
+    result["server_updates"] = (outputs.extra.get("timeline") or {}).get("updates")
     sent = outputs.extra.get("bytes_received", {})
     if sent:
         result["bytes_per_km"] = {s: round(sum(v.values()) / max(1e-9, gt.segments[s]["length_m"] / 1000.0))

@@ -32,8 +32,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=Path("data"),
                         help="where simulated datasets are kept and reused (default: %(default)s)")
     parser.add_argument("--rate", type=float, default=1.0, help="playback rate of the bags (default: real time)")
-    parser.add_argument("--stagger-s", type=float, default=25.0,
-                        help="delay between the starts of consecutive segments (default: %(default)s s)")
+    parser.add_argument("--stagger-s", type=float, default=45.0,
+                        help="delay between the starts of consecutive segments (default: %(default)s s: an agent "
+                             "takes about 0.9 of one core of a 2-core machine at 10 Hz, so two robots drive at once "
+                             "and keep up with their sensors; with less, more drive at once and fall behind)")
     parser.add_argument("--order-seed", type=int, default=None,
                         help="seed of the random start order (default: random)")
     parser.add_argument("--timeout-s", type=float, default=900.0, help="give up after this long (default: %(default)s s)")
