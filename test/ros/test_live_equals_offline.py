@@ -91,8 +91,6 @@ def test_live_keyframes_equal_offline_under_cpu_contention(tiny_dataset, ros_dom
         {s: tail(tmp_path / f"{s}_agent.log", 1500) for s in segments}
 
     for seg in segments:
-        counters = diag[seg]
-        assert counters.get("scans_without_imu") == "0", (seg, counters)
         offline = run_agent_on_bag(tiny_dataset / seg, config)
         mine = {i: m for (s, kfs) in live.items() if s.split("#")[0] == seg for i, m in kfs.items()}
         live_ids = sorted({s for s in live if s.split("#")[0] == seg})
@@ -105,3 +103,6 @@ def test_live_keyframes_equal_offline_under_cpu_contention(tiny_dataset, ros_dom
             dp = float(np.linalg.norm(T[:3, 3] - kf.T_odom_keyframe[:3, 3]))
             cos = np.clip((np.trace(T[:3, :3].T @ kf.T_odom_keyframe[:3, :3]) - 1) / 2, -1, 1)
             assert dp <= POSE_TOL_M and np.arccos(cos) <= ROT_TOL_RAD, (seg, kf.index, dp, lags)
+    for seg in segments:  # and none of them was processed without its IMU samples
+        counters = diag[seg]
+        assert counters.get("scans_without_imu", counters.get("imu_sync_timeouts")) == "0", (seg, counters)
