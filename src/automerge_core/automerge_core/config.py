@@ -5,6 +5,13 @@ docstrings live in the class docstring. This module turns them into and out of
 plain dicts and YAML, rejecting unknown keys with a message that names the key,
 and flattens them to the dotted names that ROS parameters use
 (``keyframe.spacing_m``).
+
+Why plain dataclasses and this coercion rather than pydantic (which kiss-icp uses): a
+ROS parameter is one typed leaf with a dotted name, and these classes map onto that
+one to one (``declare_config`` declares each leaf with its default, ``from_dict``
+checks what comes back); the checks that matter are the ranges in each class's
+``validate()``, which pydantic would not write for us either, and the library keeps
+no dependency for it.
 """
 
 from __future__ import annotations
