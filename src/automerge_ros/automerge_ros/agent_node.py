@@ -297,8 +297,11 @@ class AgentNode(Node):
             self._broadcast_tf(odom.header.stamp, map_frame, T_map_odom, T)
 
     def _broadcast_tf(self, stamp, map_frame: str, T_map_odom: np.ndarray, T_odom_sensor: np.ndarray) -> None:
+        if self.pub_tf is None:
+            return
         msg = TFMessage()
-        for parent, child, T in ((map_frame, self.odom_frame, T_map_odom), (self.odom_frame, self.sensor_frame, T_odom_sensor)):
+        for parent, child, T in ((map_frame, self.odom_frame, T_map_odom),
+                                 (self.odom_frame, self.sensor_frame, T_odom_sensor)):
             tf = TransformStamped()
             tf.header.stamp, tf.header.frame_id, tf.child_frame_id = stamp, parent, child
             pose = T_to_pose(T)

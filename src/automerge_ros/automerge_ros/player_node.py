@@ -61,8 +61,8 @@ class BagPlayer(Node):
 
     def _wait_for_subscribers(self) -> None:
         types = topic_types(self.bag)
-        pubs = [self._publisher(t, types[t]) for t in sorted(types) if self.topics is None or t in self.topics]
-        pubs = [p for p in pubs if p is not None]
+        pubs = [p for t in sorted(types) if self.topics is None or t in self.topics
+                if (p := self._publisher(t, types[t])) is not None]
         deadline = time.monotonic() + self.params.wait_for_subscribers_s
         while time.monotonic() < deadline and not all(p.get_subscription_count() > 0 for p in pubs):
             time.sleep(0.1)
@@ -88,7 +88,8 @@ class BagPlayer(Node):
             self._wait_for_subscribers()
         time.sleep(self.params.start_delay_s)  # let the matched readers settle
         rate = self.params.rate
-        t0_wall, t0_bag, count = None, None, 0
+        t0_wall: float | None = None
+        t0_bag, count = 0, 0
         for topic, msgtype, stamp_ns, raw in iter_raw_messages(self.bag, self.topics):
             if not rclpy.ok():
                 break

@@ -21,6 +21,7 @@ unchanged for ``settle_s`` seconds. Exits 1 when not settled after ``timeout_s``
 
 from __future__ import annotations
 
+import functools
 import json
 import struct
 import sys
@@ -33,6 +34,7 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Path as PathMsg
 from rclpy.node import Node
+from rclpy.subscription import Subscription
 from sensor_msgs.msg import PointCloud2
 
 from automerge_core.io.tum import write_tum
@@ -52,28 +54,27 @@ class Recorder(Node):
         self.agents = list(p.agents)
         self.out_dir = Path(p.out_dir)
         self.expect_segments, self.settle_s, self.timeout_s = p.expect_segments, p.settle_s, p.timeout_s
-        self.poses: dict[str, list[tuple[int, np.ndarray, str]]] = {a: [] for a in self.agents}
+        # agent -> (stamp ns, T_map_sensor, map frame, wall s) of every global pose received
+        self.poses: dict[str, list[tuple[int, np.ndarray, str, float]]] = {a: [] for a in self.agents}
         self.flushed: dict[str, bool] = {a: False for a in self.agents}
         self.counters: dict[str, dict[str, str]] = {}
         self.paths: dict[str, PathMsg] = {}
         self.first_scan: dict[str, tuple[float, int]] = {}  # agent -> (wall s, stamp ns) of its first scan
         self.clusters_seen: list[tuple[float, dict[str, int]]] = []  # (wall s, segment -> cluster) on change
-        self._scan_subs: dict[str, object] = {}
+        self._scan_subs: dict[str, Subscription] = {}
         for agent in self.agents:
             # Raw and dropped after the first message: only its stamp and arrival are wanted.
             self._scan_subs[agent] = self.create_subscription(
-                PointCloud2, f"/{agent}/points", lambda raw, a=agent: self._on_first_scan(a, raw),
-                qos.sensor(1), raw=True)
-            self.create_subscription(PoseStamped, f"/{agent}/global_pose",
-                                     lambda msg, a=agent: self._on_pose(a, msg), 100)
-            self.create_subscription(PathMsg, f"/{agent}/global_path",
-                                     lambda msg, a=agent: self.paths.__setitem__(a, msg), qos.CORRECTIONS)
+                PointCloud2, f"/{agent}/points", functools.partial(self._on_first_scan, agent), qos.sensor(1), raw=True)
+            self.create_subscription(PoseStamped, f"/{agent}/global_pose", functools.partial(self._on_pose, agent), 100)
+            self.create_subscription(PathMsg, f"/{agent}/global_path", functools.partial(self._on_path, agent),
+                                     qos.CORRECTIONS)
             self.create_subscription(DiagnosticArray, f"/{agent}/automerge/diagnostics",
-                                     lambda msg, a=agent: self._on_diagnostics(a, msg), 10)
+                                     functools.partial(self._on_diagnostics, agent), 10)
         self.create_subscription(MergeStatus, "/automerge/status", self._on_status, qos.STATUS)
         self.save_client = self.create_client(SaveResults, "/automerge/save_results")
         self.status: MergeStatus | None = None
-        self._signature = None
+        self._signature: tuple | None = None
         self._changed_at = time.monotonic()
         self._t0 = time.monotonic()
 
@@ -95,6 +96,9 @@ class Recorder(Node):
                                       time.time()))
         except ValueError:
             pass
+
+    def _on_path(self, agent: str, msg: PathMsg) -> None:
+        self.paths[agent] = msg
 
     def _on_diagnostics(self, agent: str, msg: DiagnosticArray) -> None:
         for status in msg.status:
@@ -158,7 +162,8 @@ class Recorder(Node):
         status["timeline"] = {
             "first_scan": {a: {"wall_s": w, "stamp_ns": s} for a, (w, s) in self.first_scan.items()},
             "clusters": [{"wall_s": w, "segment_cluster": c} for w, c in self.clusters_seen],
-            "global_poses": {a: [[r[3], r[0], r[2]] for r in rows] for a, rows in self.poses.items()},  # wall, stamp, frame
+            # wall s, stamp ns, frame of every global pose
+            "global_poses": {a: [[r[3], r[0], r[2]] for r in rows] for a, rows in self.poses.items()},
         }
         status["agents"] = {a: {k: int(v) if v.lstrip("-").isdigit() else v for k, v in c.items()}
                             for a, c in self.counters.items()}

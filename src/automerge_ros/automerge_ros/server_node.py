@@ -40,7 +40,7 @@ from automerge_core.errors import InputError
 from automerge_core.eval.report import write_outputs
 from automerge_core.offline.merge import build_outputs, cluster_map
 from automerge_core.node_config import ServerNodeConfig
-from automerge_core.server.merge_server import MergeServer, ServerConfig
+from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
 from automerge_msgs.msg import (
     AgentCorrection,
     DescriptorAck,
@@ -97,7 +97,7 @@ class ServerNode(Node):
         self._arrived: dict[str, dict[int, float]] = {}
         self._overlap_events: dict[str, dict] = {}
         self._update_s: deque[float] = deque(maxlen=10_000)
-        self.result = None
+        self.result: MergeResult | None = None
         self.get_logger().info(
             f"merge server up (store: {self.store_path or 'in memory'}; "
             f"descriptor HMAC {'required, ' + str(len(self.keys)) + ' agent keys' if self.keys else 'off'})")
@@ -177,19 +177,19 @@ class ServerNode(Node):
         if self._dirty:
             self._dirty = False
             t0 = time.perf_counter()
-            self.result = self.server.update()
+            self.result = r = self.server.update()
             self._update_s.append(time.perf_counter() - t0)
-            self._note_overlaps()
-            self._publish_corrections()
-            self._publish_status()
+            self._note_overlaps(r)
+            self._publish_corrections(r)
+            self._publish_status(r)
         self._request_geometry()  # after the update: it names what is needed (also right after a restart)
         self._publish_acks()  # every tick, also unchanged: an agent re-sends only against a fresh ack
 
-    def _note_overlaps(self) -> None:
+    def _note_overlaps(self, r: MergeResult) -> None:
         """When each overlap was first hypothesised and first accepted (wall s), and with how
         many matches: where a robot's time to merge goes (the demo's report)."""
         now = time.time()
-        for o, h in zip(self.result.overlaps, self.result.matches):
+        for o, h in zip(r.overlaps, r.matches):
             ev = self._overlap_events.setdefault(f"{o.seg_a}|{o.seg_b}|{o.direction}", {"seen_wall_s": now})
             if o.accepted and "accepted_wall_s" not in ev:
                 ev.update(accepted_wall_s=now, accepted_matches=o.num_matches, accepted_length_m=round(o.length_m, 1),
@@ -231,8 +231,7 @@ class ServerNode(Node):
                 pubs[agent] = None
         return pubs[agent]
 
-    def _publish_corrections(self) -> None:
-        r = self.result
+    def _publish_corrections(self, r: MergeResult) -> None:
         stamp = self.get_clock().now().to_msg()
         for segment, T in r.T_map_odom.items():
             cluster = r.cluster_of[segment]
@@ -252,8 +251,7 @@ class ServerNode(Node):
             if pub is not None:
                 pub.publish(msg)
 
-    def _publish_status(self) -> None:
-        r = self.result
+    def _publish_status(self, r: MergeResult) -> None:
         segments = sorted(r.cluster_of)
         index = {s: i for i, s in enumerate(segments)}
         msg = MergeStatus()
@@ -290,8 +288,8 @@ class ServerNode(Node):
     def _on_save(self, request: SaveResults.Request, response: SaveResults.Response) -> SaveResults.Response:
         out = Path(request.out_dir or self.out_dir)
         try:
-            self.result = self.server.update()
-            outputs = build_outputs(self.server, self.result)
+            self.result = r = self.server.update()
+            outputs = build_outputs(self.server, r)
             outputs.extra["bytes_received"] = self._bytes
             outputs.extra["timeline"] = self.timeline()
             outputs.extra["descriptors_rejected_by_node"] = dict(self._rejected)

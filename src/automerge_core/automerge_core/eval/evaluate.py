@@ -167,7 +167,8 @@ def _delivery(out_dir: Path) -> dict[str, Any]:
     for agent, c in sorted(status.get("agents", {}).items()):
         sent = int(c.get("keyframes_sent", 0))
         out[agent] = {"sent": sent, "held_by_server": held.get(agent, 0), "lost": sent - held.get(agent, 0),
-                      "resent": int(c.get("link_resent", 0)), "segments_renamed": int(c.get("link_segments_renamed", 0))}
+                      "resent": int(c.get("link_resent", 0)),
+                      "segments_renamed": int(c.get("link_segments_renamed", 0))}
     if out:
         out["_total"] = {k: sum(v[k] for v in out.values()) for k in ("sent", "held_by_server", "lost", "resent")}
     return out
@@ -346,7 +347,8 @@ def write_markdown_report(path: Path, report: dict[str, Any], dataset: Path) -> 
         f"- Loop closures: {report.get('loop_closures')}",
         f"- Wrong merges (a segment off by more than 3 m): {ev.get('wrong_merges')}", "",
         "## Accuracy (ATE RMSE, metres; one rigid alignment per cluster)", "",
-        "| cluster | segments | keyframes after merging | agents' global paths | agents' live global_pose (final frame) |",
+        "| cluster | segments | keyframes after merging | agents' global paths |"
+        " agents' live global_pose (final frame) |",
         "|---|---|---|---|---|",
     ]
     for k, c in ev.get("clusters_ate", {}).items():
@@ -375,6 +377,7 @@ def write_markdown_report(path: Path, report: dict[str, Any], dataset: Path) -> 
         lines += [f"- {s}: {v / 1000:.1f} kB/km" for s, v in ev["bytes_per_km"].items()]
     lines += ["", "## Timings", "", f"- {ev.get('timings_s')}", f"- server: {report.get('timings_s')}", "",
               "## Files", "", "- `report.json`, `trajectories/*.tum` (merged keyframes, map frame of the cluster),",
-              "  `odometry/*.tum` (before merging), `global_paths/*.tum` and `global_poses/<agent>/<frame>.tum` (what the agents",
+              "  `odometry/*.tum` (before merging), `global_paths/*.tum` and `global_poses/<agent>/<frame>.tum`"
+              " (what the agents",
               "  published), `loop_closures.csv`, `map_*.ply`, `plots/*.png`, `logs/*.log`", ""]
     path.write_text("\n".join(lines))

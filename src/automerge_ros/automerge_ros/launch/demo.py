@@ -26,8 +26,10 @@ log = logging.getLogger("automerge.demo")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("results/demo"), help="output directory (default: %(default)s)")
-    parser.add_argument("--preset", default="demo", help="simulator preset (default: %(default)s; 'tiny' for a quick run)")
+    parser.add_argument("--out", type=Path, default=Path("results/demo"),
+                        help="output directory (default: %(default)s)")
+    parser.add_argument("--preset", default="demo",
+                        help="simulator preset (default: %(default)s; 'tiny' for a quick run)")
     parser.add_argument("--seed", type=int, default=1, help="simulator seed (default: %(default)s)")
     parser.add_argument("--data", type=Path, default=Path("data"),
                         help="where simulated datasets are kept and reused (default: %(default)s)")
@@ -38,7 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "and keep up with their sensors; with less, more drive at once and fall behind)")
     parser.add_argument("--order-seed", type=int, default=None,
                         help="seed of the random start order (default: random)")
-    parser.add_argument("--timeout-s", type=float, default=900.0, help="give up after this long (default: %(default)s s)")
+    parser.add_argument("--timeout-s", type=float, default=900.0,
+                        help="give up after this long (default: %(default)s s)")
     parser.add_argument("--config-dir", type=Path, default=None,
                         help="directory with agent.yaml and server.yaml (default: the repository's config/)")
     parser.add_argument("--lossy-link", type=float, default=0.0, metavar="DROP",
