@@ -37,6 +37,7 @@ from rclpy.qos import DurabilityPolicy  # noqa: E402
 from sensor_msgs.msg import PointCloud2, PointField  # noqa: E402
 
 from automerge_core.geometry import make_T  # noqa: E402
+from automerge_core.link.validate import KeyframeLimits  # noqa: E402
 from automerge_core.types import Keyframe  # noqa: E402
 from automerge_msgs.msg import KeyframeGeometry, MergeStatus, SubmapDescriptor  # noqa: E402
 from automerge_ros import qos  # noqa: E402
@@ -338,7 +339,7 @@ def test_fuzz_agent_clouds(ros_domain, repo_root, tmp_path) -> None:
             kinds[kind] += 1
             _publish(pub, msg)
             if k % BURST == BURST - 1:  # pace: at most ~2 bursts in flight (the reader's keep-all queue is unbounded)
-                _spin_until(node, lambda: _agent_seen(_agent_counters(diag)) - _agent_seen(before) >= k + 1 - BURST,
+                _spin_until(node, lambda n=k + 1 - BURST: _agent_seen(_agent_counters(diag)) - _agent_seen(before) >= n,
                             10, agent)
                 assert agent.poll() is None, _log_tail(log)
             if k % 1000 == 999:
@@ -461,10 +462,9 @@ def _fuzz_descriptor(rng: np.random.Generator, k: int, clock: _Clock) -> tuple[s
         msg.distance_m = float(rng.choice([np.nan, np.inf, -np.inf]))
     elif kind == "conflict":  # another keyframe under an index the server already holds
         msg = _valid_msg(rng, "warm", int(rng.integers(0, 10)))
-    elif kind == "huge_index":  # valid, far ahead: buffered in a segment of its own (rejected once full)
+    elif kind == "huge_index":  # beyond the keyframes a segment may have: rejected (bad_index, link/validate.py)
         msg = _valid_msg(rng, "fzhuge", 0)
-        msg.keyframe_index = int(rng.integers(1000, 2**32))
-        accepted = True
+        msg.keyframe_index = int(rng.integers(KeyframeLimits().max_index + 1, 2**32))
     elif kind == "bad_agent_name":  # a segment id the core accepts, whose agent part is no ROS name
         # ('-', '.', '//', a leading digit, > 200 characters): the server could not create
         # /<agent>/automerge/correction and died (fixed: conversions.check_agent_id)
@@ -473,7 +473,8 @@ def _fuzz_descriptor(rng: np.random.Generator, k: int, clock: _Clock) -> tuple[s
     elif kind == "valid_weird":  # long ASCII id of '/'-separated tokens, '#k', odd quaternion scale, NaN yaw
         tokens = ["W" + "".join(rng.choice(list("abc_0123"), int(rng.integers(0, 45))))
                   for _ in range(int(rng.integers(1, 5)))]
-        msg = _valid_msg(rng, f"{'/'.join(tokens)}#{int(rng.integers(0, 2**31))}", 0)
+        # k of the grammar (link/segment_ids.py): 1 to 999,999,999, no leading zero
+        msg = _valid_msg(rng, f"{'/'.join(tokens)}#{int(rng.integers(1, 10**9))}", 0)
         q = msg.t_odom_keyframe.orientation
         s = float(rng.choice([1e-3, 1.0, 1e6]))  # not unit: the server normalizes
         q.x, q.y, q.z, q.w = q.x * s, q.y * s, q.z * s, q.w * s
