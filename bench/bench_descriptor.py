@@ -27,14 +27,14 @@ def main() -> None:
     import torch
 
     from automerge_core.descriptor import default_weights_path, get_descriptor
-    from automerge_core.descriptor.dataset import SubmapConfig, SubmapSet, simulate_submaps
+    from automerge_core.descriptor.dataset import TrainingSubmapConfig, SubmapSet, simulate_submaps
     from automerge_core.descriptor.network import preprocess_bev, preprocess_points, preprocess_projection
 
     torch.set_num_threads(args.threads)
     if args.submaps:
         data = SubmapSet.load(args.submaps)
     else:
-        data = simulate_submaps("tiny", 0, "hdl64", SubmapConfig(), progress=False)
+        data = simulate_submaps("tiny", 0, "hdl64", TrainingSubmapConfig(), progress=False)
     idx = np.linspace(0, len(data) - 1, args.repeats).astype(int)
     clouds = [data.cloud(int(i)) for i in idx]
     print(f"sub-maps: {len(clouds)} ({data.lidar}), {np.mean([len(c) for c in clouds]):.0f} points on average")

@@ -30,7 +30,7 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from automerge_core.agent.pipeline import AgentConfig
-from automerge_core.config import flatten, from_dict, load_yaml, to_dict, unflatten
+from automerge_core.config import flatten, from_dict, to_dict, unflatten
 from automerge_core.eval.metrics import rigid_align
 from automerge_core.io.rosbag import iter_sensor_data
 from automerge_core.agent.odometry import Odometry
@@ -106,7 +106,9 @@ def main() -> int:
                         "--out", str(args.work)], check=True)
     from automerge_core.sim import load_ground_truth
 
-    cfg = _with_overrides(load_yaml(AgentConfig, args.config), args.set)
+    from automerge_core.node_config import load_node_parameters
+
+    cfg = _with_overrides(load_node_parameters(args.config, "automerge_agent")[0], args.set)
     gt = load_ground_truth(args.work)
     names = args.segments.split(",") if args.segments else sorted(gt.segments)
     total: dict[str, list[np.ndarray]] = {}

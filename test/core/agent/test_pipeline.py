@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from automerge_core.agent.pipeline import AgentConfig, AgentPipeline, run_agent_on_bag, run_agent_on_scans
-from automerge_core.config import from_dict, load_yaml
+from automerge_core.config import from_dict
+from automerge_core.node_config import load_node_parameters
 from automerge_core.errors import ConfigError
 from automerge_core.geometry import rot_z, yaw_of
 from automerge_core.types import Scan
@@ -17,7 +18,7 @@ ROOT = Path(__file__).resolve().parents[3]
 
 
 def test_config_file_mirrors_the_dataclass():
-    cfg = load_yaml(AgentConfig, ROOT / "config" / "agent.yaml")
+    cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
     assert cfg == AgentConfig()
     assert cfg.keyframe.spacing_m == 5.0 and cfg.submap.radius_m == 50.0 and cfg.submap.voxel_m == 0.5
     assert cfg.descriptor.model == "bev_spectrum"

@@ -273,13 +273,13 @@ def test_lazy_quadruplet_loss_zero_and_positive() -> None:
 def test_shipped_fused_model_recognizes_held_out_places() -> None:
     """The shipped weights on a tiny simulated city never used in training (other seed, HDL-64)."""
     from automerge_core.descriptor import default_weights_path
-    from automerge_core.descriptor.dataset import SubmapConfig, simulate_submaps
+    from automerge_core.descriptor.dataset import TrainingSubmapConfig, simulate_submaps
     from automerge_core.descriptor.evaluation import EvalConfig, evaluate_submaps, make_embedders
 
     assert default_weights_path().is_file(), "the fused weights must ship with the package"
     d = get_descriptor("fused")
     assert d.name == "fused" and d.dim == 256
-    data = simulate_submaps("tiny", 5, "hdl64", SubmapConfig(scan_stride=8), progress=False)
+    data = simulate_submaps("tiny", 5, "hdl64", TrainingSubmapConfig(scan_stride=8), progress=False)
     cfg = EvalConfig(yaws_deg=(0.0, 180.0), translations_m=(2.0,), max_queries=60)
     res = evaluate_submaps(data, make_embedders(["fused", "scancontext"]), cfg, progress=False)
     fused, sc = res["descriptors"]["fused"], res["descriptors"]["scancontext"]
@@ -295,7 +295,7 @@ def test_shipped_fused_model_recognizes_held_out_places() -> None:
 def test_drift_sets_blur_the_ground_as_odometry_does_and_keep_the_keyframe_poses() -> None:
     """PRESET:SEED:LIDAR:drift: the sweeps are cast from the true poses but accumulated with
     odometry-like errors, so the ground near a keyframe thickens; keyframes stay exact."""
-    from automerge_core.descriptor.dataset import ODOMETRY_DRIFT, SubmapConfig, simulate_submaps
+    from automerge_core.descriptor.dataset import ODOMETRY_DRIFT, TrainingSubmapConfig, simulate_submaps
 
     def ground_band_std(cloud: np.ndarray) -> float:
         near = cloud[np.hypot(cloud[:, 0], cloud[:, 1]) < 15.0]
@@ -303,8 +303,8 @@ def test_drift_sets_blur_the_ground_as_odometry_does_and_keep_the_keyframe_poses
         return float(low[:, 2].std())
 
     kw = dict(segments=["seg_00"], progress=False)
-    exact = simulate_submaps("tiny", 5, "vlp16", SubmapConfig(scan_stride=8), **kw)
-    drift = simulate_submaps("tiny", 5, "vlp16", SubmapConfig(scan_stride=8, **ODOMETRY_DRIFT), **kw)
+    exact = simulate_submaps("tiny", 5, "vlp16", TrainingSubmapConfig(scan_stride=8), **kw)
+    drift = simulate_submaps("tiny", 5, "vlp16", TrainingSubmapConfig(scan_stride=8, **ODOMETRY_DRIFT), **kw)
     np.testing.assert_array_equal(drift.T_world_keyframe, exact.T_world_keyframe)
     every = range(0, len(exact), 4)
     s_exact = np.median([ground_band_std(exact.cloud(i)) for i in every])

@@ -77,7 +77,7 @@ def run(args: argparse.Namespace) -> int:
 def simulated_set(spec: str, cache: Path | None):
     """The sub-map set of a PRESET:SEED:LIDAR[:drift] spec, simulated or read from the cache
     (``drift``: sweeps accumulated with odometry-like pose errors, dataset.ODOMETRY_DRIFT)."""
-    from automerge_core.descriptor.dataset import ODOMETRY_DRIFT, SubmapConfig, SubmapSet, simulate_submaps
+    from automerge_core.descriptor.dataset import ODOMETRY_DRIFT, TrainingSubmapConfig, SubmapSet, simulate_submaps
 
     try:
         preset, seed, lidar, *rest = spec.split(":")
@@ -90,7 +90,7 @@ def simulated_set(spec: str, cache: Path | None):
     path = cache / f"{preset}_{seed_i}_{lidar}{suffix}.npz" if cache else None
     if path is not None and path.is_file():
         return SubmapSet.load(path)
-    data = simulate_submaps(preset, seed_i, lidar, SubmapConfig(**ODOMETRY_DRIFT) if rest else None)
+    data = simulate_submaps(preset, seed_i, lidar, TrainingSubmapConfig(**ODOMETRY_DRIFT) if rest else None)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
         data.save(path)

@@ -28,7 +28,7 @@ if TYPE_CHECKING:
     from scipy.spatial import cKDTree
 
 __all__ = [
-    "SubmapConfig",
+    "TrainingSubmapConfig",
     "SegmentMap",
     "SubmapSet",
     "voxel_downsample",
@@ -42,7 +42,7 @@ log = logging.getLogger(__name__)
 
 
 @dataclass
-class SubmapConfig:
+class TrainingSubmapConfig:
     """How sub-maps are cut from ground-truth-aligned scans.
 
     spacing_m: path length between keyframes [m].
@@ -75,7 +75,7 @@ class SubmapConfig:
 # agent's were before the gyro carried the tilt (bench/eval_place_agent.py; the measured
 # drift: docs/results.md, "Place recognition on the agent's sub-maps").
 class DriftFields(TypedDict):
-    """The drift fields of :class:`SubmapConfig` (``SubmapConfig(**drift)``)."""
+    """The drift fields of :class:`TrainingSubmapConfig` (``TrainingSubmapConfig(**drift)``)."""
 
     drift_tilt_deg: float
     drift_yaw_deg: float
@@ -85,7 +85,7 @@ class DriftFields(TypedDict):
 ODOMETRY_DRIFT: DriftFields = {"drift_tilt_deg": 1.0, "drift_yaw_deg": 0.5, "drift_z_m": 0.4}
 
 
-def _drift_poses(path_m: np.ndarray, cfg: SubmapConfig,
+def _drift_poses(path_m: np.ndarray, cfg: TrainingSubmapConfig,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """(n, 4, 4) rotation errors (right-multiplied: about the sensor) and (n,) vertical
     errors [m] at the sweeps' path distances: an Ornstein-Uhlenbeck process per axis."""
@@ -220,7 +220,7 @@ def build_segment_map(
     T_world_lidar: np.ndarray,
     stamps_s: np.ndarray,
     scans: Iterable[tuple[int, np.ndarray, np.ndarray | None]],
-    cfg: SubmapConfig,
+    cfg: TrainingSubmapConfig,
 ) -> SegmentMap:
     """Accumulate a segment: scans are (pose index, points (N, 3) sensor frame, times_s or None)."""
     chunks: list[np.ndarray] = []
@@ -246,7 +246,7 @@ def build_segment_map(
 
 def load_sim_submaps(
     sim_dir: str | Path,
-    cfg: SubmapConfig | None = None,
+    cfg: TrainingSubmapConfig | None = None,
     *,
     segments: list[str] | None = None,
     progress: bool = True,
@@ -256,7 +256,7 @@ def load_sim_submaps(
     from automerge_core.sim import load_ground_truth
     from automerge_core.types import Scan
 
-    cfg = cfg or SubmapConfig()
+    cfg = cfg or TrainingSubmapConfig()
     sim_dir = Path(sim_dir)
     gt = load_ground_truth(sim_dir)
     names = segments if segments is not None else list(gt.segments)
@@ -298,7 +298,7 @@ def simulate_submaps(
     preset: str,
     seed: int,
     lidar: str,
-    cfg: SubmapConfig | None = None,
+    cfg: TrainingSubmapConfig | None = None,
     *,
     segments: list[str] | None = None,
     progress: bool = True,
@@ -315,7 +315,7 @@ def simulate_submaps(
     from automerge_core.sim.lidar import RayCaster, get_lidar_model
     from automerge_core.sim.presets import get_preset
 
-    cfg = cfg or SubmapConfig()
+    cfg = cfg or TrainingSubmapConfig()
     scen = build_scenario(get_preset(preset), seed)
     model = get_lidar_model(lidar)
     caster = RayCaster(scen.world, model)
