@@ -114,13 +114,13 @@ class AgentNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "automerge/diagnostics", 10)
         self.pub_tf = self.create_publisher(TFMessage, "/tf", 100) if TFMessage else None
 
-        # Three callback groups, each its own executor thread. Scans and the server's
-        # messages must not share one: rclpy's executor offers a busy mutually exclusive
-        # group's entities in a fixed order, so a scan backlog (an agent behind its sensor)
-        # starved corrections, acks and geometry requests until the stream ended. The
-        # pipeline and outbox are shared by the two (self._lock; waits are at most one
-        # scan); the sync is shared with the IMU thread (self._sync_lock, held briefly),
-        # so IMU samples are taken while a scan registers.
+        # Callback groups for scans, the server's messages and the IMU poll, on three
+        # executor threads. Scans and the server's messages must not share one: rclpy's
+        # executor offers a busy mutually exclusive group's entities in a fixed order, so a
+        # scan backlog (an agent behind its sensor) starved corrections, acks and geometry
+        # requests until the stream ended. The pipeline and outbox are shared by the two
+        # (self._lock; waits are at most one scan); the sync is shared with the IMU poll
+        # (self._sync_lock, held briefly), so IMU samples are taken while a scan registers.
         self._lock = threading.RLock()
         self._sync_lock = threading.Lock()
         scans, control = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
@@ -211,8 +211,12 @@ class AgentNode(Node):
         out: list[Imu] = []
         sub = self._imu_sub
         with sub.handle:
-            while len(out) < limit:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            for _ in range(limit):
+                try:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except Exception as exc:  # a sample that does not deserialize: skipped, counted
+                    self._reject("malformed_imu", str(exc))
+                    continue
                 if taken is None:
                     break
                 out.append(taken[0])

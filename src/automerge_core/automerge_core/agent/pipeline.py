@@ -458,9 +458,13 @@ def run_agent_on_scans(
         else:
             merger.add_scan(item)
         out += pipe.feed(merger.pop())
+        merger.take_events()  # counted in merger.stats; reported once below
     out += pipe.feed(merger.flush())
     out += pipe.finish()
     pipe.stats.update({f"sync_{k}": v for k, v in merger.stats.items()})
+    if merger.stats["scans_without_imu"]:
+        log.warning("agent %s: %d scans processed without their IMU samples (the IMU fell silent)",
+                    pipe.agent_id, merger.stats["scans_without_imu"])
     return out
 
 
