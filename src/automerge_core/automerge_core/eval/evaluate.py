@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import bisect
 import json
 from pathlib import Path
 from typing import Any
@@ -212,6 +213,7 @@ def time_to_merge(timeline: dict[str, Any], gt: Any, *, rate: float = 1.0, road_
         stamps, T = gt.poses(robot)
         tracks[robot] = (T[:, :3, 3], f["wall_s"] + (stamps - f["stamp_ns"]) * 1e-9 / rate)
     snapshots = [(c["wall_s"], c["segment_cluster"]) for c in timeline.get("clusters", [])]
+    snapshot_walls = [w for w, _ in snapshots]
     out: dict[str, float | None] = {}
     for r, (P, wall) in tracks.items():
         mapped = np.zeros(len(P), bool)
@@ -228,8 +230,8 @@ def time_to_merge(timeline: dict[str, Any], gt: Any, *, rate: float = 1.0, road_
         t50 = float(wall[reached[0]])
         merged_at = None
         for w, _stamp, frame in timeline.get("global_poses", {}).get(r, []):
-            k = max((i for i, (ws, _) in enumerate(snapshots) if ws <= w), default=None)
-            if k is None:
+            k = bisect.bisect_right(snapshot_walls, w) - 1  # the clusters reported last before the pose
+            if k < 0:
                 continue
             clusters = snapshots[k][1]
             anchor = frame.rpartition("map_")[2]  # a cluster's frame is named after its smallest segment
