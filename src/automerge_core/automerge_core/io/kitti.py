@@ -32,6 +32,7 @@ __all__ = [
     "read_kitti_bin",
     "read_kitti_calib_Tr",
     "read_kitti_poses",
+    "write_kitti_poses",
     "write_kitti_sequence",
 ]
 
@@ -74,6 +75,15 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
     T = np.tile(np.eye(4), (len(vals), 1, 1))
     T[:, :3, :4] = vals.reshape(-1, 3, 4)
     return T
+
+
+def write_kitti_poses(path: str | Path, T: np.ndarray) -> Path:
+    """(N, 4, 4) poses as a KITTI poses file: one line per pose, the 3x4 [R | t] row by row
+    (what evo's ``evo_ape kitti`` and the KITTI devkit read)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(path, np.asarray(T, dtype=np.float64)[:, :3, :4].reshape(-1, 12), fmt="%.9g")
+    return path
 
 
 def _lidar_poses(seq_dir: Path) -> np.ndarray | None:

@@ -19,8 +19,9 @@ import numpy as np
 from automerge_core.agent.pipeline import AgentConfig, run_agent_on_bag
 from automerge_core.config import from_dict
 from automerge_core.errors import ConfigError
-from automerge_core.eval.report import MergeOutputs, write_outputs
-from automerge_core.geometry import transform_points
+from automerge_core.eval.report import MergeOutputs, PoseGraphExport, write_outputs
+from automerge_core.geometry import inv_T, transform_points
+from automerge_core.server.graph import factor_rows
 from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
 from automerge_core.agent.submap import voxel_downsample
 from automerge_core.types import Keyframe
@@ -97,11 +98,23 @@ def build_outputs(server: MergeServer, result: MergeResult,
         (a, b), matches = max(pairs.items(), key=lambda kv: len(kv[1]))
         da, db = server.descriptors(a), server.descriptors(b)
         difference = (a, b, 1.0 - da @ db.T, np.array(matches))
+    bcfg = server.config.backend
+    odometry = {s: server.keyframe_poses(s) for s in segments}
+    closures = []
+    for o, h in zip(result.overlaps, result.matches):
+        if not o.accepted:
+            continue
+        Ta, Tb = odometry[o.seg_a][1], odometry[o.seg_b][1]
+        for m in factor_rows(len(h.idx_a), server.config.max_factors_per_overlap):  # as the graph has them
+            ia, ib = int(h.idx_a[m]), int(h.idx_b[m])
+            closures.append((o.seg_a, ia, o.seg_b, ib, inv_T(Ta[ia]) @ o.T_a_b @ Tb[ib]))
+    graph = PoseGraphExport(closures, (bcfg.odom_sigma_m, bcfg.odom_sigma_rad),
+                            (bcfg.closure_sigma_m, bcfg.closure_sigma_rad))
     return MergeOutputs(
         segments=segments,
         clusters=[list(c) for c in result.clusters],
         trajectories={s: (result.stamps_ns[s], result.poses[s]) for s in segments},
-        odometry={s: server.keyframe_poses(s) for s in segments},
+        odometry=odometry,
         closures=[c.to_dict() for c in result.closures],
         weights=dict(result.weights),
         maps=maps,
@@ -110,6 +123,7 @@ def build_outputs(server: MergeServer, result: MergeResult,
                "overlaps": [{"a": o.seg_a, "b": o.seg_b, "direction": o.direction, "length_m": round(o.length_m, 1),
                              "matches": o.num_matches, "accepted": o.accepted, "status": o.status,
                              "reason": o.reason} for o in result.overlaps]},
+        graph=graph,
     )
 
 

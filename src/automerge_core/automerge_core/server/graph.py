@@ -123,7 +123,7 @@ class ClusterGraphs:
             Ta, Tb = self._odometry(h.seg_a), self._odometry(h.seg_b)
             rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
             mine = [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
-                    for m in _factor_rows(len(h.idx_a), self.max_factors_per_overlap)]
+                    for m in factor_rows(len(h.idx_a), self.max_factors_per_overlap)]
             if k not in in_graph:
                 left_out.append((k, mine))
                 continue
@@ -195,7 +195,7 @@ class ClusterGraphs:
         return sum(len(f) for f in self.frozen.values())
 
 
-def _factor_rows(n: int, k: int) -> list[int]:
+def factor_rows(n: int, k: int) -> list[int]:
     """Of an overlap's n matches, the rows that become factors: at most k, evenly spread,
     the first and the last included (the ends carry the overlap's rotation)."""
     if n <= k:
