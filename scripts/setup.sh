@@ -54,12 +54,17 @@ src_hash=$( { find msgs src -type f \( -name '*.msg' -o -name '*.srv' -o -name '
 if [ "$(cat install/.automerge-build 2>/dev/null || true)" != "$src_hash" ]; then
   log "colcon build (msgs/, src/)"
   mkdir -p log
+  # msgs/tf2_msgs stands in for ROS's tf2_msgs only where none is installed (PyPI wheels)
+  SKIP=()
+  if env -u PYTHONPATH "$AUTOMERGE_VENV/bin/python" -c "import tf2_msgs.msg" >/dev/null 2>&1; then
+    SKIP=(--packages-skip tf2_msgs)
+  fi
   (
     export PATH="$AUTOMERGE_VENV/bin:$PATH"
     export AMENT_PREFIX_PATH="$AUTOMERGE_VENV" CMAKE_PREFIX_PATH="$AUTOMERGE_VENV"
     export PYTHONWARNINGS="ignore"
     "$AUTOMERGE_VENV/bin/colcon" --log-base log build --symlink-install \
-      --base-paths msgs src --metas colcon.meta \
+      --base-paths msgs src --metas colcon.meta "${SKIP[@]}" \
       --cmake-args -DPython3_EXECUTABLE="$AUTOMERGE_VENV/bin/python" -DBUILD_TESTING=OFF \
       --event-handlers console_cohesion- summary+ status- >log/colcon-build.txt 2>&1 \
       || { tail -50 log/colcon-build.txt >&2; log "colcon build failed: see log/colcon-build.txt"; exit 1; }

@@ -18,7 +18,8 @@
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>rcl_interfaces</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
-  <!-- tf2_msgs is used when present (a full ROS install; not on PyPI): no dependency. -->
+  <!-- ROS's tf2_msgs on a full install; msgs/tf2_msgs (TFMessage only) where it is absent (PyPI) -->
+  <exec_depend>tf2_msgs</exec_depend>
 
   <export>
     <build_type>ament_python</build_type>

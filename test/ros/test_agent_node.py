@@ -14,8 +14,9 @@ from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from geometry_msgs.msg import PoseStamped  # noqa: E402
 from nav_msgs.msg import Odometry  # noqa: E402
 from rclpy.qos import QoSProfile  # noqa: E402
+from tf2_msgs.msg import TFMessage  # noqa: E402
 
-from automerge_core.geometry import make_T, rot_z  # noqa: E402
+from automerge_core.geometry import make_T, rot_z, xyz_quat_to_T  # noqa: E402
 from automerge_msgs.msg import AgentCorrection, SubmapDescriptor  # noqa: E402
 from automerge_ros import qos  # noqa: E402
 from automerge_ros.conversions import T_to_pose, pose_to_T, stamp_to_ns  # noqa: E402
@@ -43,6 +44,8 @@ def test_player_agent_descriptors_and_global_pose(tiny_dataset, ros_domain, repo
     node.create_subscription(Odometry, f"/{seg}/odom",
                              lambda m: odom.__setitem__(stamp_to_ns(m.header.stamp), pose_to_T(m.pose.pose)), 1000)
     node.create_subscription(PoseStamped, f"/{seg}/global_pose", global_poses.append, QoSProfile(depth=1000))
+    tf_msgs: list[TFMessage] = []
+    node.create_subscription(TFMessage, "/tf", tf_msgs.append, QoSProfile(depth=1000))
     corr_pub = node.create_publisher(AgentCorrection, f"/{seg}/automerge/correction", qos.CORRECTIONS)
     agent = player = None
     try:
@@ -99,6 +102,25 @@ def test_player_agent_descriptors_and_global_pose(tiny_dataset, ros_domain, repo
             np.testing.assert_allclose(pose_to_T(p.pose), T_map_odom @ T_odom, atol=1e-3)
             matched += 1
     assert matched >= 10
+
+    # /tf: odom -> lidar for every scan, map -> odom with it once corrected; composed, the
+    # global pose of the same stamp
+    tf_at: dict[int, dict[tuple[str, str], np.ndarray]] = {}
+    for m in tf_msgs:
+        for tf in m.transforms:
+            tr, r = tf.transform.translation, tf.transform.rotation
+            T = xyz_quat_to_T(np.array([tr.x, tr.y, tr.z]), np.array([r.x, r.y, r.z, r.w]))
+            tf_at.setdefault(stamp_to_ns(tf.header.stamp), {})[(tf.header.frame_id, tf.child_frame_id)] = T
+    odom_lidar = (f"{seg}/odom", f"{seg}/lidar")
+    assert sum(odom_lidar in v for v in tf_at.values()) >= 0.8 * len(odom), (len(tf_at), len(odom))
+    composed = 0
+    for p in global_poses:
+        frames = tf_at.get(stamp_to_ns(p.header.stamp), {})
+        if ("automerge/map_0", f"{seg}/odom") in frames and odom_lidar in frames:
+            T = frames[("automerge/map_0", f"{seg}/odom")] @ frames[odom_lidar]
+            np.testing.assert_allclose(T, pose_to_T(p.pose), atol=1e-6)
+            composed += 1
+    assert composed >= 0.8 * len(global_poses), (composed, len(global_poses))
 
 
 def test_clean_stop_sends_the_unfinished_keyframes(tiny_dataset, ros_domain, repo_root, tmp_path) -> None:

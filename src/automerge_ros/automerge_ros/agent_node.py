@@ -9,8 +9,9 @@ Subscribes  <ns>/points (PointCloud2, sensor QoS), <ns>/imu (sensor_msgs/Imu, op
 Publishes   <ns>/odom (nav_msgs/Odometry), /automerge/descriptors (SubmapDescriptor),
             /automerge/geometry (KeyframeGeometry, on request), <ns>/global_pose
             (PoseStamped in the merged map frame, once corrected), <ns>/global_path
-            (Path of keyframes), <ns>/automerge/diagnostics (DiagnosticArray: counters,
-            lag behind the sensor, scans processed without their IMU samples).
+            (Path of keyframes), /tf (<ns>/odom -> <ns>/lidar per scan, and
+            map -> <ns>/odom once corrected), <ns>/automerge/diagnostics (DiagnosticArray:
+            counters, lag behind the sensor, scans processed without their IMU samples).
 
 The node is an adapter: scans and IMU samples go through
 automerge_core.link.sync.SensorSync (the stamp order `automerge merge` uses, so
@@ -37,6 +38,7 @@ import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, PointCloud2
+from tf2_msgs.msg import TFMessage  # ROS's, or msgs/tf2_msgs where the install has none
 
 from automerge_core.agent.pipeline import AgentConfig, AgentPipeline
 from automerge_core.errors import ConfigError, InputError
@@ -57,6 +59,7 @@ from automerge_msgs.msg import (
 from automerge_ros import qos
 from automerge_ros.conversions import (
     T_to_pose,
+    T_to_transform,
     cloud_to_scan,
     descriptor_fields,
     imu_to_sample,
@@ -68,11 +71,6 @@ from automerge_ros.conversions import (
 from automerge_ros.params import declare_config, reject_unknown_parameters
 from automerge_ros.runtime import run_node
 
-try:  # tf2_msgs ships with a full ROS install, not with the PyPI wheels
-    from geometry_msgs.msg import TransformStamped
-    from tf2_msgs.msg import TFMessage
-except ImportError:  # pragma: no cover - depends on the install
-    TFMessage = None
 
 
 def _exclusive(callback):
@@ -112,7 +110,7 @@ class AgentNode(Node):
         self.pub_global = self.create_publisher(PoseStamped, "global_pose", 10)
         self.pub_path = self.create_publisher(Path, "global_path", qos.CORRECTIONS)
         self.pub_diag = self.create_publisher(DiagnosticArray, "automerge/diagnostics", 10)
-        self.pub_tf = self.create_publisher(TFMessage, "/tf", 100) if TFMessage else None
+        self.pub_tf = self.create_publisher(TFMessage, "/tf", qos.TF)
 
         # Callback groups for scans, the server's messages and the IMU poll, on three
         # executor threads. Scans and the server's messages must not share one: rclpy's
@@ -281,6 +279,8 @@ class AgentNode(Node):
         self.outbox.mark_sent(kf, time.monotonic())
 
     def _publish_odometry(self, stamp_ns: int) -> None:
+        """Odometry and /tf (odom -> lidar) for every registered scan; once the server has
+        placed the segment, also its global pose and map -> odom."""
         T = self.pipeline.T_odom_sensor
         odom = Odometry()
         odom.header.stamp = ns_to_stamp(stamp_ns)
@@ -288,32 +288,17 @@ class AgentNode(Node):
         odom.child_frame_id = self.sensor_frame
         odom.pose.pose = T_to_pose(T)
         self.pub_odom.publish(odom)
+        transforms = [T_to_transform(T, self.odom_frame, self.sensor_frame, odom.header.stamp)]
         correction = self.corrections.get(self.pipeline.segment_id)
-        if correction is None:
-            return
-        _, map_frame, T_map_odom = correction
-        pose = PoseStamped()
-        pose.header.stamp = odom.header.stamp
-        pose.header.frame_id = map_frame
-        pose.pose = T_to_pose(T_map_odom @ T)
-        self.pub_global.publish(pose)
-        if self.pub_tf is not None:
-            self._broadcast_tf(odom.header.stamp, map_frame, T_map_odom, T)
-
-    def _broadcast_tf(self, stamp, map_frame: str, T_map_odom: np.ndarray, T_odom_sensor: np.ndarray) -> None:
-        if self.pub_tf is None:
-            return
-        msg = TFMessage()
-        for parent, child, T in ((map_frame, self.odom_frame, T_map_odom),
-                                 (self.odom_frame, self.sensor_frame, T_odom_sensor)):
-            tf = TransformStamped()
-            tf.header.stamp, tf.header.frame_id, tf.child_frame_id = stamp, parent, child
-            pose = T_to_pose(T)
-            tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (
-                pose.position.x, pose.position.y, pose.position.z)
-            tf.transform.rotation = pose.orientation
-            msg.transforms.append(tf)
-        self.pub_tf.publish(msg)
+        if correction is not None:
+            _, map_frame, T_map_odom = correction
+            pose = PoseStamped()
+            pose.header.stamp = odom.header.stamp
+            pose.header.frame_id = map_frame
+            pose.pose = T_to_pose(T_map_odom @ T)
+            self.pub_global.publish(pose)
+            transforms.append(T_to_transform(T_map_odom, map_frame, self.odom_frame, odom.header.stamp))
+        self.pub_tf.publish(TFMessage(transforms=transforms))
 
     def _publish_path(self) -> None:
         segment = self.pipeline.segment_id

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Pose
+from geometry_msgs.msg import Pose, TransformStamped
 from sensor_msgs.msg import Imu, PointCloud2, PointField
 
 from automerge_core.geometry import T_to_xyz_quat, xyz_quat_to_T
@@ -25,6 +25,7 @@ __all__ = [
     "ns_to_stamp",
     "pose_to_T",
     "T_to_pose",
+    "T_to_transform",
     "cloud_to_scan",
     "points_to_cloud",
     "imu_to_sample",
@@ -49,6 +50,17 @@ def pose_to_T(pose: Pose) -> np.ndarray:
     if not np.isfinite(norm) or norm < 1e-9:
         raise ValueError("pose has an invalid quaternion")
     return xyz_quat_to_T(np.array([p.x, p.y, p.z]), quat / norm)
+
+
+def T_to_transform(T: np.ndarray, parent_frame: str, child_frame: str, stamp: Time) -> TransformStamped:
+    """(4, 4) pose of ``child_frame`` in ``parent_frame`` -> TransformStamped (for /tf)."""
+    xyz, q = T_to_xyz_quat(T)
+    tf = TransformStamped()
+    tf.header.stamp, tf.header.frame_id, tf.child_frame_id = stamp, parent_frame, child_frame
+    tf.transform.translation.x, tf.transform.translation.y, tf.transform.translation.z = (float(v) for v in xyz)
+    r = tf.transform.rotation
+    r.x, r.y, r.z, r.w = (float(v) for v in q)
+    return tf
 
 
 def T_to_pose(T: np.ndarray) -> Pose:

@@ -2,7 +2,7 @@
 
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data
 
-__all__ = ["SENSOR", "PLAYBACK", "sensor", "DESCRIPTORS", "CORRECTIONS", "STATUS", "GEOMETRY"]
+__all__ = ["SENSOR", "PLAYBACK", "sensor", "DESCRIPTORS", "CORRECTIONS", "STATUS", "GEOMETRY", "TF"]
 
 # Raw LiDAR / IMU: best effort, shallow (drivers publish this way).
 SENSOR = qos_profile_sensor_data
@@ -47,6 +47,14 @@ STATUS = CORRECTIONS
 
 # Geometry requests and answers: reliable, volatile; the server re-asks on loss.
 GEOMETRY = QoSProfile(
+    history=HistoryPolicy.KEEP_LAST,
+    depth=100,
+    reliability=ReliabilityPolicy.RELIABLE,
+    durability=DurabilityPolicy.VOLATILE,
+)
+
+# /tf: what tf2_ros's broadcaster and listener use (reliable, volatile, depth 100).
+TF = QoSProfile(
     history=HistoryPolicy.KEEP_LAST,
     depth=100,
     reliability=ReliabilityPolicy.RELIABLE,
