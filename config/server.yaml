@@ -12,6 +12,14 @@
     geometry_request_timeout_s: 5.0   # an unanswered geometry request is sent again [s]
     map_frame_prefix: automerge/map_  # a cluster's map frame: this + its anchor segment's id
     map_period_s: 10.0                # /automerge/merged_map period [s] while subscribed; 0: never
+    record_mcap: ""                   # write each update's snapshot to this MCAP file (Foxglove)
+    view:                             # the Foxglove live view (automerge_core.view.foxglove)
+      enabled: false                  # start a WebSocket server: Foxglove, "Open connection", ws://host:port
+      host: 127.0.0.1                 # 127.0.0.1: this machine only; 0.0.0.0: every interface
+      port: 8765
+      map_voxel_m: 2.0                # the maps shown, downsampled [m]
+      map_period_s: 10.0              # maps at most this often [s]; the rest every update
+      max_closure_lines: 5000         # closure lines of each kind per snapshot
     # -- the server's (ServerConfig) --
     lcd:
       sequence_length: 7

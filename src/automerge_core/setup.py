@@ -20,6 +20,7 @@ setup(
         "kiss-icp>=1.0",  # agent odometry
         "matplotlib>=3.7",  # merge outputs' plots/ (default on)
         "tqdm>=4.60",
+        "foxglove-sdk>=0.30",  # results.mcap and the live view (automerge_core.view)
     ],
     extras_require={
         # the network descriptors ("fused", "point", "projection"), `automerge train`, `automerge eval-place`

@@ -20,6 +20,7 @@ from automerge_core.errors import ConfigError
 from automerge_core.link.auth import SigningConfig
 from automerge_core.link.outbox import OutboxConfig
 from automerge_core.link.sync import SyncConfig
+from automerge_core.view.foxglove import ViewConfig
 
 __all__ = ["AgentNodeConfig", "ServerNodeConfig", "PlayerNodeConfig", "RecorderNodeConfig", "NODES",
            "load_node_parameters"]
@@ -83,6 +84,9 @@ class ServerNodeConfig:
     geometry_request_timeout_s: a geometry request unanswered this long [s] is sent again.
     map_frame_prefix: a cluster's map frame is this plus its anchor segment's id.
     map_period_s: period [s] of /automerge/merged_map (only while subscribed); 0: never.
+    record_mcap: write every update's snapshot of the merge to this MCAP file, for
+        Foxglove (automerge_core.view.foxglove; the demo's results.mcap); empty: no file.
+    view: the Foxglove live view (a WebSocket server; off by default).
     """
 
     store_path: str = ""
@@ -91,10 +95,13 @@ class ServerNodeConfig:
     geometry_request_timeout_s: float = 5.0
     map_frame_prefix: str = "automerge/map_"
     map_period_s: float = 10.0
+    record_mcap: str = ""
+    view: ViewConfig = field(default_factory=ViewConfig)
 
     def validate(self) -> None:
         if self.update_period_s <= 0 or self.geometry_request_timeout_s <= 0 or self.map_period_s < 0:
             raise ConfigError("update_period_s > 0, geometry_request_timeout_s > 0 and map_period_s >= 0 required")
+        self.view.validate()
 
 
 @dataclass

@@ -41,6 +41,7 @@ from automerge_core.eval.report import write_outputs
 from automerge_core.offline.merge import build_outputs, cluster_map
 from automerge_core.node_config import ServerNodeConfig
 from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
+from automerge_core.view.foxglove import MergeView
 from automerge_msgs.msg import (
     AgentCorrection,
     DescriptorAck,
@@ -73,6 +74,23 @@ class ServerNode(Node):
         self.request_timeout_s = p.geometry_request_timeout_s
         self.map_frame_prefix = p.map_frame_prefix
         self.server = MergeServer(self.config, store_path=self.store_path)
+        self._view: MergeView | None = None
+        self._view_s: deque[float] | None = None  # durations of the Foxglove snapshots [s]
+        self._sinks: list = []
+        if p.record_mcap or p.view.enabled:  # one Foxglove context, written to the file and the live view
+            import foxglove
+
+            from automerge_core.view.foxglove import record, serve_live
+
+            ctx = foxglove.Context()
+            if p.record_mcap:
+                self._sinks.append(record(p.record_mcap, ctx))
+            if p.view.enabled:
+                self._live = serve_live(p.view, ctx)
+                self.get_logger().info(f"Foxglove live view on ws://{p.view.host}:{self._live.port()}")
+                self._sinks.append(self._live)
+            self._view = MergeView(ctx, p.view, p.map_frame_prefix)
+            self._view_s = deque(maxlen=10_000)
         auth = self.config.auth
         self.keys = load_keys(auth.keys_file) if auth.require_hmac else None
 
@@ -179,6 +197,10 @@ class ServerNode(Node):
             t0 = time.perf_counter()
             self.result = r = self.server.update()
             self._update_s.append(time.perf_counter() - t0)
+            if self._view is not None and self._view_s is not None:
+                t1 = time.perf_counter()
+                self._view.snapshot(r, self.server.geometry, self.get_clock().now().nanoseconds)
+                self._view_s.append(time.perf_counter() - t1)
             self._note_overlaps(r)
             self._publish_corrections(r)
             self._publish_status(r)
@@ -197,11 +219,16 @@ class ServerNode(Node):
 
     def timeline(self) -> dict:
         """Keyframe arrivals, overlap events and update durations, for the report."""
-        d = np.array(self._update_s) if self._update_s else np.zeros(1)
-        return {"keyframe_arrival_wall_s": {s: [a[i] for i in sorted(a)] for s, a in self._arrived.items()},
-                "overlaps": self._overlap_events,
-                "updates": {"count": len(self._update_s), "p50_s": round(float(np.median(d)), 3),
-                            "p95_s": round(float(np.percentile(d, 95)), 3), "max_s": round(float(d.max()), 3)}}
+        def summary(durations) -> dict:
+            d = np.array(durations) if durations else np.zeros(1)
+            return {"count": len(durations or []), "p50_s": round(float(np.median(d)), 3),
+                    "p95_s": round(float(np.percentile(d, 95)), 3), "max_s": round(float(d.max()), 3)}
+
+        out = {"keyframe_arrival_wall_s": {s: [a[i] for i in sorted(a)] for s, a in self._arrived.items()},
+               "overlaps": self._overlap_events, "updates": summary(self._update_s)}
+        if self._view_s is not None:
+            out["view_snapshots"] = summary(self._view_s)  # the Foxglove snapshot after each update
+        return out
 
     def _publish_acks(self) -> None:
         by_agent: dict[str, list[str]] = {}
@@ -301,6 +328,13 @@ class ServerNode(Node):
         return response
 
     def close(self) -> None:
+        if self._view is not None and self.result is not None:
+            try:  # the last snapshot with the maps, then the file is complete
+                self._view.snapshot(self.result, self.server.geometry, self.get_clock().now().nanoseconds, final=True)
+            except Exception as exc:  # closing must not fail
+                self.get_logger().error(f"last Foxglove snapshot failed: {exc}")
+        for sink in self._sinks:
+            (sink.close if hasattr(sink, "close") else sink.stop)()
         self.server.close()
 
 

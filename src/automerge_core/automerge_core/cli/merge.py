@@ -49,10 +49,12 @@ def run(args: argparse.Namespace) -> int:
     agent_config, server_config = load_merge_config(args.config)
     job = MergeJob(agent_config, server_config, points_topic=args.points_topic,
                    imu_topic=args.imu_topic, jobs=args.jobs)
-    outputs = job.run(args.bags, ground_truth=args.ground_truth)
+    args.out.mkdir(parents=True, exist_ok=True)
+    outputs = job.run(args.bags, ground_truth=args.ground_truth, record=args.out / "results.mcap")
     job.write(outputs, args.out, plots=not args.no_plots)
     report = outputs.report()
     print(f"segments: {len(report['segments'])}, clusters: {report['clusters']}")
     print(f"loop closures: {report['loop_closures']}")
-    print(f"written: {args.out}/report.json, trajectories/, loop_closures.csv, map_*.ply, plots/")
+    print(f"written: {args.out}/report.json, trajectories/, loop_closures.csv, map_*.ply, plots/, "
+          "results.mcap (open it in Foxglove)")
     return 0

@@ -58,13 +58,16 @@ def load_merge_config(path: str | Path | None) -> tuple[AgentConfig, ServerConfi
             configs(("server", "automerge_server"), ServerConfig, ServerNodeConfig))
 
 
-def serve_offline(server: MergeServer, keyframes: list[Keyframe], max_rounds: int = 10) -> MergeResult:
+def serve_offline(server: MergeServer, keyframes: list[Keyframe], max_rounds: int = 10,
+                  on_result: Callable[[MergeResult], None] | None = None) -> MergeResult:
     """Feed keyframes to the server and answer its geometry requests from their sub-maps
-    (automerge_core.server.loop.serve, one update after all keyframes)."""
+    (automerge_core.server.loop.serve, one update after all keyframes); ``on_result`` sees
+    every update's result."""
     from automerge_core.server.loop import serve
 
     submaps = {(kf.segment_id, kf.index): kf.submap for kf in keyframes}
-    return serve(server, keyframes, lambda seg, idx: submaps.get((seg, idx)), max_rounds=max_rounds)
+    return serve(server, keyframes, lambda seg, idx: submaps.get((seg, idx)), max_rounds=max_rounds,
+                 on_result=on_result)
 
 
 def cluster_map(result: MergeResult, cluster: int, submap_of: Callable[[str, int], np.ndarray | None],
@@ -139,6 +142,31 @@ def _agent_job(bag: str, config: AgentConfig, points_topic: str | None, imu_topi
                        "wall_s": time.perf_counter() - t0}
 
 
+class _Recording:
+    """results.mcap of an offline merge: a snapshot per server update, the maps with the last
+    (offline there is no clock: the updates are stamped a second apart)."""
+
+    def __init__(self, path: Path, submap_of: Callable[[str, int], np.ndarray | None]):
+        import foxglove
+
+        from automerge_core.view.foxglove import MergeView, record
+
+        self._ctx = foxglove.Context()
+        self._writer = record(path, self._ctx)
+        self._view = MergeView(self._ctx)
+        self._submap_of = submap_of
+        self._n = 0
+
+    def snapshot(self, result: MergeResult) -> None:
+        self._n += 1
+        self._view.snapshot(result, None, self._n * 1_000_000_000)
+
+    def close(self, result: MergeResult) -> None:
+        self._n += 1
+        self._view.snapshot(result, self._submap_of, self._n * 1_000_000_000, final=True)
+        self._writer.close()
+
+
 class MergeJob:
     """`automerge merge` as a function: bags in, MergeOutputs out."""
 
@@ -173,16 +201,21 @@ class MergeJob:
                     per_bag[name] = info
         return keyframes, per_bag
 
-    def run(self, bags: list[Path], ground_truth: Path | None = None) -> MergeOutputs:
+    def run(self, bags: list[Path], ground_truth: Path | None = None, record: Path | None = None) -> MergeOutputs:
+        """``record``: an MCAP file for Foxglove with a snapshot of every server update
+        (automerge_core.view.foxglove)."""
         t0 = time.perf_counter()
         keyframes, per_bag = self.run_agents(bags)
         t_agents = time.perf_counter() - t0
         log.info("agents: %d keyframes from %d bags in %.1f s", len(keyframes), len(bags), t_agents)
         t1 = time.perf_counter()
         server = MergeServer(self.server_config)
-        result = serve_offline(server, keyframes)
-        t_server = time.perf_counter() - t1
         by_key = {(kf.segment_id, kf.index): kf.submap for kf in keyframes}
+        recorder = _Recording(record, lambda s, i: by_key.get((s, i))) if record is not None else None
+        result = serve_offline(server, keyframes, on_result=recorder.snapshot if recorder else None)
+        if recorder is not None:
+            recorder.close(result)
+        t_server = time.perf_counter() - t1
         outputs = build_outputs(server, result, lambda s, i: by_key.get((s, i)))
         server.close()
         outputs.timings_s = {"agents": t_agents, "server": t_server, "total": time.perf_counter() - t0}

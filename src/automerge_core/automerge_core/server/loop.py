@@ -26,7 +26,7 @@ Event = Callable[[str, int, bool], None]
 
 def serve(server: MergeServer, keyframes: Iterable[Keyframe], geometry: Geometry | None, *,
           update_every: int = 0, update_after_rejected: bool = True, max_rounds: int = 10,
-          on_event: Event | None = None) -> MergeResult:
+          on_event: Event | None = None, on_result: Callable[[MergeResult], None] | None = None) -> MergeResult:
     """Feed ``keyframes`` to ``server`` in order and return the result once no geometry is
     needed (or after ``max_rounds`` more updates).
 
@@ -38,7 +38,15 @@ def serve(server: MergeServer, keyframes: Iterable[Keyframe], geometry: Geometry
         schedule was not accepted (a duplicate, as a restarted node's timer does).
     on_event: called with ("kf", k, accepted) after the k-th keyframe, ("update", k,
         False) before its scheduled update and ("updated", k, False) after the answers.
+    on_result: called with the result of every update (a recording of the merge as it grew).
     """
+
+    def update() -> MergeResult:
+        result = server.update()
+        if on_result is not None:
+            on_result(result)
+        return result
+
 
     def answer() -> None:
         if geometry is not None:
@@ -52,14 +60,14 @@ def serve(server: MergeServer, keyframes: Iterable[Keyframe], geometry: Geometry
         if update_every and k % update_every == update_every - 1 and (accepted or update_after_rejected):
             if on_event is not None:
                 on_event("update", k, False)
-            server.update()
+            update()
             answer()
             if on_event is not None:
                 on_event("updated", k, False)
-    result = server.update()
+    result = update()
     for _ in range(max_rounds):
         if not server.needed_geometry():
             break
         answer()
-        result = server.update()
+        result = update()
     return result

@@ -93,7 +93,7 @@ def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Pa
     procs = [ProcessSpec(
         name="server", command="automerge_server", role="service",
         params_file=str(config_dir / "server.yaml"),
-        params={"store_path": str(out / "server.db"), "out_dir": str(out)},
+        params={"store_path": str(out / "server.db"), "out_dir": str(out), "record_mcap": str(out / "results.mcap")},
     )]
     if lossy_link > 0:
         procs.append(ProcessSpec(name="link", command="automerge_fault_relay", role="service",
