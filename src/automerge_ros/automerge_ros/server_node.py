@@ -74,23 +74,24 @@ class ServerNode(Node):
         self.request_timeout_s = p.geometry_request_timeout_s
         self.map_frame_prefix = p.map_frame_prefix
         self.server = MergeServer(self.config, store_path=self.store_path)
-        self._view: MergeView | None = None
-        self._view_s: deque[float] | None = None  # durations of the Foxglove snapshots [s]
+        self._views: list[MergeView] = []  # the MCAP file's and the live view's, each on its own context
+        self._view_s: deque[float] = deque(maxlen=10_000)  # durations of the Foxglove snapshots [s]
         self._sinks: list = []
-        if p.record_mcap or p.view.enabled:  # one Foxglove context, written to the file and the live view
+        if p.record_mcap or p.view.enabled:
             import foxglove
 
             from automerge_core.view.foxglove import record, serve_live
 
-            ctx = foxglove.Context()
             if p.record_mcap:
+                ctx = foxglove.Context()
                 self._sinks.append(record(p.record_mcap, ctx))
+                self._views.append(MergeView(ctx, p.view, p.map_frame_prefix))
             if p.view.enabled:
-                self._live = serve_live(p.view, ctx)
-                self.get_logger().info(f"Foxglove live view on ws://{p.view.host}:{self._live.port()}")
-                self._sinks.append(self._live)
-            self._view = MergeView(ctx, p.view, p.map_frame_prefix)
-            self._view_s = deque(maxlen=10_000)
+                live, view = serve_live(p.view, foxglove.Context())
+                view.frame_prefix = p.map_frame_prefix
+                self._sinks.append(live)
+                self._views.append(view)
+                self.get_logger().info(f"Foxglove live view on ws://{p.view.host}:{live.port}")
         auth = self.config.auth
         self.keys = load_keys(auth.keys_file) if auth.require_hmac else None
 
@@ -197,9 +198,10 @@ class ServerNode(Node):
             t0 = time.perf_counter()
             self.result = r = self.server.update()
             self._update_s.append(time.perf_counter() - t0)
-            if self._view is not None and self._view_s is not None:
+            if self._views:
                 t1 = time.perf_counter()
-                self._view.snapshot(r, self.server.geometry, self.get_clock().now().nanoseconds)
+                for view in self._views:
+                    view.snapshot(r, self.server.geometry, self.get_clock().now().nanoseconds)
                 self._view_s.append(time.perf_counter() - t1)
             self._note_overlaps(r)
             self._publish_corrections(r)
@@ -226,8 +228,8 @@ class ServerNode(Node):
 
         out = {"keyframe_arrival_wall_s": {s: [a[i] for i in sorted(a)] for s, a in self._arrived.items()},
                "overlaps": self._overlap_events, "updates": summary(self._update_s)}
-        if self._view_s is not None:
-            out["view_snapshots"] = summary(self._view_s)  # the Foxglove snapshot after each update
+        if self._views:
+            out["view_snapshots"] = summary(self._view_s)  # the Foxglove snapshots after each update
         return out
 
     def _publish_acks(self) -> None:
@@ -328,9 +330,9 @@ class ServerNode(Node):
         return response
 
     def close(self) -> None:
-        if self._view is not None and self.result is not None:
+        for view in self._views if self.result is not None else []:
             try:  # the last snapshot with the maps, then the file is complete
-                self._view.snapshot(self.result, self.server.geometry, self.get_clock().now().nanoseconds, final=True)
+                view.snapshot(self.result, self.server.geometry, self.get_clock().now().nanoseconds, final=True)
             except Exception as exc:  # closing must not fail
                 self.get_logger().error(f"last Foxglove snapshot failed: {exc}")
         for sink in self._sinks:

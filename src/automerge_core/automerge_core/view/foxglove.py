@@ -11,13 +11,15 @@ a cluster's (``automerge/map_<anchor>``, the frames the robots' global poses use
                                                             (at most every ``map_period_s``)
     /automerge/status                automerge.MergeStatus  JSON: revision, clusters, keyframes, closures
 
-A :class:`MergeView` writes to a ``foxglove.Context``; :func:`record` adds an MCAP file to
-the context and :func:`serve_live` a WebSocket server, so one snapshot goes to both.
+A :class:`MergeView` writes to a ``foxglove.Context``: :func:`record` puts an MCAP file on a
+context, :func:`serve_live` a WebSocket server (with a view of its own, which sends a client
+that subscribes the channel's latest message: the file gets each message once).
 """
 
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,11 +88,26 @@ def record(path: str | Path, context: Any) -> Any:
     return foxglove.open_mcap(str(path), allow_overwrite=True, context=context)
 
 
-def serve_live(config: ViewConfig, context: Any) -> Any:
-    """A Foxglove WebSocket server on ``context`` (stop it with ``.stop()``)."""
+def serve_live(config: ViewConfig, context: Any) -> tuple[Any, MergeView]:
+    """A Foxglove WebSocket server on ``context`` (stop it with ``.stop()``) and the view that
+    feeds it. A client that subscribes gets the channel's latest message at once: the map and
+    the trajectories change only when the merge does, and a viewer opened on a settled merge
+    would otherwise wait for the next update."""
     import foxglove
+    from foxglove.websocket import ServerListener
 
-    return foxglove.start_server(name="automerge", host=config.host, port=config.port, context=context)
+    class Resend(ServerListener):
+        view: MergeView | None = None
+
+        def on_subscribe(self, client: Any, channel: Any) -> None:
+            if self.view is not None:
+                self.view.resend(channel.topic)
+
+    listener = Resend()
+    server = foxglove.start_server(name="automerge", host=config.host, port=config.port, context=context,
+                                   server_listener=listener)
+    listener.view = MergeView(context, config)
+    return server, listener.view
 
 
 class MergeView:
@@ -113,7 +130,21 @@ class MergeView:
         self._maps: dict[str, Any] = {}
         self._poses: dict[str, Any] = {}
         self._last_map_ns: int | None = None
+        self._latest: dict[str, tuple[Any, Any]] = {}  # topic -> (channel, its latest message)
+        self._lock = threading.Lock()
         self.snapshots = 0
+
+    def _log(self, channel: Any, msg: Any, log_time_ns: int) -> None:
+        channel.log(msg, log_time=log_time_ns)
+        with self._lock:
+            self._latest[channel.topic()] = (channel, msg)
+
+    def resend(self, topic: str) -> None:
+        """Log a channel's latest message again (for a client that just subscribed)."""
+        with self._lock:
+            latest = self._latest.get(topic)
+        if latest is not None:
+            latest[0].log(latest[1])
 
     # ------------------------------------------------------------------ helpers
     def _msgs(self) -> Any:
@@ -149,9 +180,8 @@ class MergeView:
                                    color=m.Color(r=r, g=g, b=b, a=1.0))
             entities.append(m.SceneEntity(timestamp=stamp, frame_id=self._frame(result, c), id=f"segment/{seg}",
                                           frame_locked=True, lines=[line]))
-        self._trajectories.log(m.SceneUpdate(entities=entities), log_time=log_time_ns)
-        self._closures.log(m.SceneUpdate(entities=self._closure_entities(result, stamp, identity)),
-                           log_time=log_time_ns)
+        self._log(self._trajectories, m.SceneUpdate(entities=entities), log_time_ns)
+        self._log(self._closures, m.SceneUpdate(entities=self._closure_entities(result, stamp, identity)), log_time_ns)
         for seg in sorted(result.cluster_of):
             agent = seg.partition("#")[0]
             latest = max((s for s in result.cluster_of if s.partition("#")[0] == agent),
@@ -162,15 +192,15 @@ class MergeView:
             if ch is None:
                 ch = self._poses[agent] = self._fc.PoseInFrameChannel(f"/automerge/robots/{agent}/pose",
                                                                       context=self._ctx)
-            ch.log(m.PoseInFrame(timestamp=stamp, frame_id=self._frame(result, result.cluster_of[seg]),
-                                 pose=self._pose(result.poses[seg][-1])), log_time=log_time_ns)
+            self._log(ch, m.PoseInFrame(timestamp=stamp, frame_id=self._frame(result, result.cluster_of[seg]),
+                                        pose=self._pose(result.poses[seg][-1])), log_time_ns)
         stats = result.stats
-        self._status.log({"revision": int(result.revision), "segments": len(result.cluster_of),
+        self._log(self._status, {"revision": int(result.revision), "segments": len(result.cluster_of),
                           "keyframes": int(sum(len(v) for v in result.stamps_ns.values())),
                           "clusters": [list(c) for c in result.clusters],
                           "closures_accepted": int(stats.get("closures_accepted", 0)),
                           "closures_rejected": int(stats.get("closures_rejected", 0)),
-                          "geometry_pending": len(result.needed_geometry)}, log_time=log_time_ns)
+                          "geometry_pending": len(result.needed_geometry)}, log_time_ns)
         due = self._last_map_ns is None or (log_time_ns - self._last_map_ns) * 1e-9 >= self.config.map_period_s
         if submap_of is not None and (final or due):
             self._log_maps(result, submap_of, stamp, identity, log_time_ns)
@@ -217,6 +247,6 @@ class MergeView:
             ch = self._maps.get(anchor)
             if ch is None:
                 ch = self._maps[anchor] = self._fc.PointCloudChannel(f"/automerge/map/{anchor}", context=self._ctx)
-            ch.log(m.PointCloud(timestamp=stamp, frame_id=self._frame(result, k), pose=identity, point_stride=12,
-                                fields=fields, data=np.ascontiguousarray(points, dtype="<f4").tobytes()),
-                   log_time=log_time_ns)
+            self._log(ch, m.PointCloud(timestamp=stamp, frame_id=self._frame(result, k), pose=identity,
+                                       point_stride=12, fields=fields,
+                                       data=np.ascontiguousarray(points, dtype="<f4").tobytes()), log_time_ns)
