@@ -198,14 +198,14 @@ class ServerNode(Node):
             t0 = time.perf_counter()
             self.result = r = self.server.update()
             self._update_s.append(time.perf_counter() - t0)
-            if self._views:
+            self._note_overlaps(r)
+            self._publish_corrections(r)
+            self._publish_status(r)
+            if self._views:  # after the corrections: the robots never wait for the view
                 t1 = time.perf_counter()
                 for view in self._views:
                     view.snapshot(r, self.server.geometry, self.get_clock().now().nanoseconds)
                 self._view_s.append(time.perf_counter() - t1)
-            self._note_overlaps(r)
-            self._publish_corrections(r)
-            self._publish_status(r)
         self._request_geometry()  # after the update: it names what is needed (also right after a restart)
         self._publish_acks()  # every tick, also unchanged: an agent re-sends only against a fresh ack
 
