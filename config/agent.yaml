@@ -39,10 +39,20 @@
       max_num_threads: 0
       initial_threshold_m: 2.0
       min_motion_th_m: 0.1
-      max_speed_mps: 50.0
-      max_rotation_rate_radps: 3.0
-      max_accel_mps2: 20.0
+      vehicle: car                # plausibility limits: car, ground_robot or handheld (automerge_core.agent.odometry)
+      max_speed_mps: 0.0          # 0.0: the vehicle profile's (car: 50 m/s)
+      max_rotation_rate_radps: 0.0  # 0.0: the profile's (car: 1.5 rad/s)
+      max_accel_mps2: 0.0         # 0.0: the profile's (car: 10 m/s^2)
       accel_slack_mps: 3.0
+      keep_chain: true            # an implausible registration is re-registered or predicted, not restarted
+      retry_max_correspondence_m: 0.5
+      fitness_radius_m: 0.5
+      keep_fitness_ratio: 0.8
+      min_fitness: 0.5
+      degeneracy_ratio: 0.0         # > 0: solution remapping along degenerate directions (off)
+      max_predicted_s: 3.0
+      link_speed_sigma_mps: 1.0
+      link_max_gap_s: 10.0
       ground_vehicle_motion: true
     gravity:
       mode: auto

@@ -37,6 +37,20 @@ float32[] descriptor
 # when the model gives none. Helps the server fit transforms on straight roads.
 float32 yaw_hint_rad
 
+# Segment link: set on the first keyframe an agent sends of a segment that continues
+# another segment of the same recording after the agent's odometry had to restart
+# (the motion model bridged the break: too long on predictions, or a gap in the
+# stamps); empty on every other keyframe. The server keeps the two segments in one
+# cluster and joins them by a weak between-factor unless its overlaps contradict it.
+# link_from_segment: the previous segment's id (same agent).
+string link_from_segment
+
+# Pose of this segment's odometry frame in link_from_segment's odometry frame, as the
+# motion model predicts it; covariance row-major 6x6 in this segment's frame, order
+# (x, y, z, rot x, rot y, rot z) as in geometry_msgs/PoseWithCovariance (diagonal).
+# Unused when link_from_segment is empty.
+geometry_msgs/PoseWithCovariance link_t_prev_odom
+
 # Optional HMAC-SHA256 over the canonical encoding of the fields above, keyed by
 # the agent's key from the server configuration; empty when authentication is off.
 uint8[] hmac

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-__all__ = ["Scan", "ImuSample", "Keyframe"]
+__all__ = ["Scan", "ImuSample", "Keyframe", "SegmentLink"]
 
 
 @dataclass
@@ -46,6 +46,24 @@ class ImuSample:
 
 
 @dataclass
+class SegmentLink:
+    """A segment continues another one of the same recording after an odometry restart.
+
+    from_segment: the previous piece (same agent).
+    T_prev_odom: (4, 4) pose of this segment's odometry frame in from_segment's,
+        predicted by the agent's motion model across the restart.
+    sigmas: (6,) std-devs of that pose [rx, ry, rz (rad), x, y, z (m)], in this
+        segment's frame (GTSAM Pose3 tangent order): the motion model's covariance,
+        diagonal. The server adds it as a weak between-factor and keeps the two
+        pieces in one cluster unless the evidence contradicts it.
+    """
+
+    from_segment: str
+    T_prev_odom: np.ndarray
+    sigmas: np.ndarray
+
+
+@dataclass
 class Keyframe:
     """One keyframe of a segment, as the agent sends it and the server stores it.
 
@@ -56,6 +74,8 @@ class Keyframe:
     yaw_hint_rad: the sub-map's principal direction in the keyframe frame, or NaN.
     submap: (M, 3) float32 downsampled sub-map in the keyframe frame, or None
         when it is not (or no longer) held.
+    link: on the first keyframe the agent sends of a segment that continues
+        another after an odometry restart, the link to it; else None.
     """
 
     segment_id: str
@@ -67,3 +87,4 @@ class Keyframe:
     model: str
     yaw_hint_rad: float = float("nan")
     submap: np.ndarray | None = field(default=None, repr=False)
+    link: SegmentLink | None = None

@@ -17,7 +17,7 @@ from sensor_msgs.msg import Imu, PointCloud2, PointField
 from automerge_core.geometry import T_to_xyz_quat, xyz_quat_to_T
 from automerge_core.io.pointcloud import decode_pointcloud2, encode_pointcloud2
 from automerge_core.link import segment_ids
-from automerge_core.types import ImuSample, Keyframe, Scan
+from automerge_core.types import ImuSample, Keyframe, Scan, SegmentLink
 from automerge_msgs.msg import SubmapDescriptor
 
 __all__ = [
@@ -125,7 +125,28 @@ def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str) -> SubmapDescr
     msg.dim = int(kf.descriptor.shape[0])
     msg.descriptor = np.asarray(kf.descriptor, dtype=np.float32)
     msg.yaw_hint_rad = float(kf.yaw_hint_rad)
+    if kf.link is not None:
+        msg.link_from_segment = kf.link.from_segment
+        msg.link_t_prev_odom.pose = T_to_pose(kf.link.T_prev_odom)
+        msg.link_t_prev_odom.covariance = _link_covariance(np.asarray(kf.link.sigmas, dtype=np.float64))
     return msg
+
+
+def _link_covariance(sigmas: np.ndarray) -> np.ndarray:
+    """[rx ry rz x y z] std-devs -> the row-major 6x6 covariance of geometry_msgs/PoseWithCovariance
+    ([x y z rx ry rz] order)."""
+    return np.diag(np.r_[sigmas[3:], sigmas[:3]] ** 2).ravel()
+
+
+def _link_of(msg: SubmapDescriptor) -> SegmentLink | None:
+    if not msg.link_from_segment:
+        return None
+    cov = np.asarray(msg.link_t_prev_odom.covariance, dtype=np.float64).reshape(6, 6)
+    var = np.diag(cov)
+    if not np.all(np.isfinite(var)) or np.any(var <= 0):
+        raise ValueError("link covariance has a non-positive or non-finite variance")
+    sig = np.sqrt(var)
+    return SegmentLink(msg.link_from_segment, pose_to_T(msg.link_t_prev_odom.pose), np.r_[sig[3:], sig[:3]])
 
 
 def descriptor_fields(msg: SubmapDescriptor) -> dict:
@@ -134,7 +155,16 @@ def descriptor_fields(msg: SubmapDescriptor) -> dict:
     return {"agent_id": msg.agent_id, "segment_id": msg.segment_id, "index": int(msg.keyframe_index),
             "stamp_ns": stamp_to_ns(msg.header.stamp), "pose": (p.x, p.y, p.z, q.x, q.y, q.z, q.w),
             "distance_m": msg.distance_m, "model": msg.model,
-            "descriptor": np.asarray(msg.descriptor, dtype=np.float32), "yaw_hint_rad": msg.yaw_hint_rad}
+            "descriptor": np.asarray(msg.descriptor, dtype=np.float32), "yaw_hint_rad": msg.yaw_hint_rad,
+            **_link_fields(msg)}
+
+
+def _link_fields(msg: SubmapDescriptor) -> dict:
+    if not msg.link_from_segment:
+        return {}
+    lp, lq = msg.link_t_prev_odom.pose.position, msg.link_t_prev_odom.pose.orientation
+    return {"link_from_segment": msg.link_from_segment, "link_pose": (lp.x, lp.y, lp.z, lq.x, lq.y, lq.z, lq.w),
+            "link_covariance": [float(v) for v in msg.link_t_prev_odom.covariance]}
 
 
 def check_agent_id(agent_id: str) -> str:
@@ -162,4 +192,5 @@ def msg_to_keyframe(msg: SubmapDescriptor) -> Keyframe:
         descriptor=descriptor,
         model=msg.model,
         yaw_hint_rad=float(msg.yaw_hint_rad),
+        link=_link_of(msg),
     )

@@ -39,15 +39,20 @@ def test_kitti00_translation_error_under_2_percent(kitti00):
     assert od.stats["failures"] == 0
 
 
-def test_failure_on_impossible_jump(kitti00):
-    od = Odometry(OdometryConfig(max_speed_mps=20.0), GravityConfig(mode="none"))
+@pytest.mark.parametrize("keep_chain", [True, False])
+def test_impossible_jump(kitti00, keep_chain):
+    od = Odometry(OdometryConfig(max_speed_mps=20.0, keep_chain=keep_chain), GravityConfig(mode="none"))
     results = [od.register(kitti00[i][0]) for i in range(4)]
     assert results[0].new_segment and not any(r.new_segment for r in results[1:])
     # frame 9 presented 0.1 s after frame 3: ~3.5 m in 0.1 s = 35 m/s > 20 m/s
     jump = kitti00[9][0]
     fake = Scan(stamp_ns=kitti00[3][0].stamp_ns + 100_000_000, points=jump.points)
     r = od.register(fake)
-    assert r.failure == "speed" and r.new_segment
+    assert r.implausible == "speed" and od.stats["implausible"] == 1
+    # a real jump in the data: the scan fits ICP's jump far better than anything near the
+    # prediction, so even a kept chain restarts, as "lost" (unlinked); without keep_chain
+    # every implausible increment restarts
+    assert r.failure == ("lost" if keep_chain else "speed") and r.new_segment and r.link is None
     np.testing.assert_allclose(r.T_odom_sensor, np.eye(4))
     assert od.stats["failures"] == 1
 

@@ -235,8 +235,10 @@ def test_bad_per_point_times_are_dropped_not_fatal():
     assert pipe.last_skip_reason == "" and pipe.stats["times_dropped"] == 1
 
 
-def test_odometry_failure_starts_a_sub_segment():
-    cfg = from_dict(AgentConfig, {"odometry": {"max_speed_mps": 15.0}})
+def test_odometry_restart_starts_a_sub_segment():
+    # keep_chain off: every implausible registration restarts (the chain-keeping and the
+    # links: test_odometry_breaks.py)
+    cfg = from_dict(AgentConfig, {"odometry": {"max_speed_mps": 15.0, "keep_chain": False}})
     pipe = AgentPipeline(cfg, "r")
     good = _stream(30)
     for s in good[:10]:

@@ -43,10 +43,31 @@ sweep, is disabled). The published pose and points are then moved to the
 instant of the scan's stamp (``times_s == deskew_reference_s``), so poses match
 stamps.
 
-Odometry failure: an increment no vehicle makes (speed, rotation rate or
-acceleration above the limits of :class:`OdometryConfig`) restarts KISS-ICP;
-:meth:`Odometry.register` reports it (``new_segment``) so the agent starts a new
-sub-segment instead of sending a corrupted chain.
+Implausible registrations keep the chain. An increment the vehicle cannot make
+(speed, rotation rate or acceleration above the limits its :class:`VehicleLimits`
+profile derives from its dynamics) is not a reason to restart: in tunnels, along
+long uniform walls, on highways and in fast turns the registration is unreliable
+for a second or two, and a restart would only throw away the link between the
+pieces. Instead (:meth:`Odometry.register`):
+
+1. the scan is registered again from the motion model's prediction (constant
+   velocity; the gyro's rotation where an IMU is there) with a tighter
+   correspondence distance (``retry_max_correspondence_m``), so ICP cannot slide
+   far along a degenerate direction; a plausible result is taken ("retried");
+2. otherwise the data decides. The fitness (share of the scan's points with a
+   local-map point within ``fitness_radius_m``) at the prediction is compared with
+   the fitness at ICP's implausible answer. Where the prediction fits about as well
+   (``keep_fitness_ratio``), the geometry does not tell the two apart (a degenerate
+   stretch): the prediction is taken for this scan, flagged "predicted", and
+   KISS-ICP's local map is kept. Where the data clearly prefers the jump, or fits
+   nowhere, the scan contradicts continuous motion (a kidnapping, a corrupted
+   stream): KISS-ICP restarts and the new piece is *not* linked (failure "lost");
+3. after more than ``max_predicted_s`` of predictions in a row the chain is truly
+   lost: KISS-ICP restarts, and the result carries an :class:`OdometryLink`, the
+   motion model's relative pose between the two pieces' frames with its
+   covariance (failure "diverged"), which the agent sends and the server adds as
+   a weak between-factor. :meth:`Odometry.motion_state` gives the same link
+   across a gap in the stamps.
 """
 
 from __future__ import annotations
@@ -68,6 +89,10 @@ if TYPE_CHECKING:
 
 __all__ = [
     "OdometryConfig",
+    "VehicleLimits",
+    "VEHICLE_PROFILES",
+    "OdometryLink",
+    "MotionState",
     "GravityConfig",
     "OdometryResult",
     "Odometry",
@@ -80,6 +105,36 @@ log = logging.getLogger(__name__)
 
 GRAVITY_MPS2 = 9.80665
 _GRAVITY_MODES = ("auto", "imu", "ground", "none")
+
+
+@dataclass(frozen=True)
+class VehicleLimits:
+    """What a platform can do, with margin: an increment beyond it is a registration error.
+
+    max_speed_mps [m/s], max_rotation_rate_radps (about any axis) [rad/s],
+    max_accel_mps2 (change of speed) [m/s^2].
+    """
+
+    max_speed_mps: float
+    max_rotation_rate_radps: float
+    max_accel_mps2: float
+
+
+#: Plausibility limits per platform, from its dynamics (not from any dataset):
+#:
+#: - car: 50 m/s (180 km/h); 1.5 rad/s: a car's yaw rate is bounded by grip
+#:   (lateral acceleration a <= ~9 m/s^2, rate a / v) and at low speed by its turning
+#:   circle (v / R with R >= ~4.5 m): about 1 rad/s at most, plus margin for roll and
+#:   pitch on bumps; 10 m/s^2: full braking on dry asphalt (~1 g).
+#: - ground_robot (skid-steer or differential-drive field robot, e.g. Husky or Jackal
+#:   class): 3 m/s; 3 rad/s turning on the spot; 5 m/s^2 (stops within ~0.3 s).
+#: - handheld (a walking or running operator): 5 m/s; 6 rad/s (a hand swinging the
+#:   sensor round); 20 m/s^2 (steps and swings shake a hand-held sensor by about 2 g).
+VEHICLE_PROFILES: dict[str, VehicleLimits] = {
+    "car": VehicleLimits(50.0, 1.5, 10.0),
+    "ground_robot": VehicleLimits(3.0, 3.0, 5.0),
+    "handheld": VehicleLimits(5.0, 6.0, 20.0),
+}
 
 
 @dataclass
@@ -98,12 +153,47 @@ class OdometryConfig:
     max_num_threads: KISS-ICP threads; 0 = automatic.
     initial_threshold_m: KISS-ICP adaptive_threshold.initial_threshold.
     min_motion_th_m: KISS-ICP adaptive_threshold.min_motion_th.
-    max_speed_mps: an increment faster than this is an odometry failure.
-    max_rotation_rate_radps: an increment rotating faster than this is a failure.
+    vehicle: the platform's dynamics profile, one of :data:`VEHICLE_PROFILES`
+        ("car", "ground_robot", "handheld"); it gives the plausibility limits below.
+    max_speed_mps: an increment faster than this is implausible [m/s]; 0: the profile's.
+    max_rotation_rate_radps: an increment rotating faster than this is implausible
+        [rad/s]; 0: the profile's.
     max_accel_mps2: a speed change faster than this (plus ``accel_slack_mps`` per scan)
-        is a failure (checked from the tenth scan of a segment on: the first
-        registrations against a nearly empty local map are noisy).
-    accel_slack_mps: speed noise allowed on top of ``max_accel_mps2 * dt``.
+        is implausible [m/s^2]; 0: the profile's (checked from the tenth scan of a
+        segment on: the first registrations against a nearly empty local map are noisy).
+    accel_slack_mps: the registration's speed noise allowed on top of
+        ``max_accel_mps2 * dt`` [m/s]: a sensor property, not the vehicle's (an ICP
+        error of 0.1 m at 10 Hz is 1 m/s; two consecutive ones 2 m/s).
+    keep_chain: after an implausible registration, keep the chain (re-register, else
+        predict; see the module docstring). False: restart KISS-ICP on every implausible
+        increment, unlinked (the behaviour before chains were kept; for comparisons).
+    retry_max_correspondence_m: correspondence distance of the re-registration from
+        the prediction after an implausible increment [m] (KISS-ICP's own is 3 sigma of
+        its adaptive threshold, up to metres at speed).
+    fitness_radius_m: a scan point "fits" when a local-map point lies within this [m].
+    keep_fitness_ratio: after an implausible registration the re-registration (or, if
+        that is implausible too, the prediction) is kept when the scan's fitness there
+        is at least this times its fitness at ICP's implausible answer (the data cannot
+        tell them apart); below, the scan contradicts continuous motion and the chain
+        restarts unlinked (0..1).
+    min_fitness: ...and at least this share of its points above the ground fits there
+        (0..1); a scan that fits nowhere near the prediction is a jump in the data.
+    degeneracy_ratio: a registration is degenerate along the weakest direction of its
+        translation information (sum of n n^T over the scan's surface normals) when
+        that eigenvalue is below this share of the second weakest; along that
+        direction the motion model's prediction replaces ICP's translation (solution
+        remapping, Zhang et al. ICRA 2016). A uniform corridor constrains nothing
+        along its axis, and nearest-neighbour ICP then slides toward the previous
+        scan's ring pattern (zero motion). 0 (the default) disables it: on the simulated
+        corridors it did not remove the drift (a speed change inside a corridor is
+        unobservable without an IMU: docs/results.md), and on a street with poles and
+        recesses it threw away real, if weak, constraints along the street.
+    max_predicted_s: after this long on predictions in a row [s] the chain is lost:
+        KISS-ICP restarts, linked to the previous piece by the motion model.
+    link_speed_sigma_mps: std of the motion model's speed error across a link [m/s]
+        (the registration's speed noise, see accel_slack_mps).
+    link_max_gap_s: a link spans at most this long without registrations [s]
+        (stamp gaps included); beyond, the pieces are not linked.
     ground_vehicle_motion: a wheeled vehicle does not move along its own up axis (on a
         slope its body tilts with the road, and the climb then comes from the tilt);
         with it, the scan-to-scan translation's component along the sensor's z axis
@@ -124,10 +214,20 @@ class OdometryConfig:
     max_num_threads: int = 0
     initial_threshold_m: float = 2.0
     min_motion_th_m: float = 0.1
-    max_speed_mps: float = 50.0
-    max_rotation_rate_radps: float = 3.0
-    max_accel_mps2: float = 20.0
+    vehicle: str = "car"
+    max_speed_mps: float = 0.0
+    max_rotation_rate_radps: float = 0.0
+    max_accel_mps2: float = 0.0
     accel_slack_mps: float = 3.0
+    keep_chain: bool = True
+    retry_max_correspondence_m: float = 0.5
+    fitness_radius_m: float = 0.5
+    keep_fitness_ratio: float = 0.8
+    min_fitness: float = 0.5
+    degeneracy_ratio: float = 0.0
+    max_predicted_s: float = 3.0
+    link_speed_sigma_mps: float = 1.0
+    link_max_gap_s: float = 10.0
     ground_vehicle_motion: bool = True
 
     def validate(self) -> None:
@@ -135,9 +235,24 @@ class OdometryConfig:
             raise ConfigError("odometry: need 0 <= min_range_m < max_range_m")
         if self.voxel_size_m <= 0.0:
             raise ConfigError("odometry.voxel_size_m must be > 0")
+        if self.vehicle not in VEHICLE_PROFILES:
+            raise ConfigError(f"odometry.vehicle {self.vehicle!r}; expected one of {', '.join(VEHICLE_PROFILES)}")
         for name in ("max_speed_mps", "max_rotation_rate_radps", "max_accel_mps2"):
+            if getattr(self, name) < 0.0:
+                raise ConfigError(f"odometry.{name} must be >= 0 (0: the vehicle profile's)")
+        for name in ("retry_max_correspondence_m", "fitness_radius_m", "max_predicted_s", "link_speed_sigma_mps",
+                     "link_max_gap_s"):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"odometry.{name} must be > 0")
+        if not (0.0 <= self.keep_fitness_ratio <= 1.0 and 0.0 <= self.min_fitness <= 1.0):
+            raise ConfigError("odometry.keep_fitness_ratio and min_fitness must be in [0, 1]")
+
+    def limits(self) -> VehicleLimits:
+        """The plausibility limits: the vehicle profile's, where a field is not set (0)."""
+        p = VEHICLE_PROFILES[self.vehicle]
+        return VehicleLimits(self.max_speed_mps or p.max_speed_mps,
+                             self.max_rotation_rate_radps or p.max_rotation_rate_radps,
+                             self.max_accel_mps2 or p.max_accel_mps2)
 
 
 @dataclass
@@ -195,15 +310,72 @@ class GravityConfig:
 
 
 @dataclass
+class OdometryLink:
+    """The motion model's relative pose between two pieces of one recording.
+
+    T_prev_odom: (4, 4) pose of the new piece's odometry frame (its first scan) in the
+        previous piece's odometry frame, predicted by constant velocity.
+    sigmas: (6,) std-devs [rx, ry, rz (rad), x, y, z (m)] of that pose, in the new
+        frame (GTSAM's Pose3 tangent order), grown over ``span_s``.
+    span_s: how long the prediction bridges [s] (predicted scans and stamp gap).
+    """
+
+    T_prev_odom: np.ndarray
+    sigmas: np.ndarray
+    span_s: float
+
+
+@dataclass
+class MotionState:
+    """What a link across a restart is predicted from: the last scan of a chain.
+
+    stamp_ns: its stamp; T_odom_sensor: its pose (4, 4); delta: motion over one
+    frame period (4, 4) and frame_dt_s that period [s]; predicted_s: how long the
+    chain had run on predictions before it [s].
+    """
+
+    stamp_ns: int
+    T_odom_sensor: np.ndarray
+    delta: np.ndarray
+    frame_dt_s: float
+    predicted_s: float
+
+    def link_to(self, stamp_ns: int, config: OdometryConfig) -> OdometryLink | None:
+        """The link to a new piece starting at ``stamp_ns``, or None beyond ``link_max_gap_s``.
+
+        Position std: ``link_speed_sigma_mps * t + max_accel / 3 * t^2 / 2`` (speed error
+        and an unknown acceleration whose 3-sigma is the vehicle's limit), plus 0.1 m;
+        rotation std: ``max_rotation_rate / 3 * t`` plus 0.01 rad, with t the span.
+        """
+        gap_s = max(0.0, (int(stamp_ns) - self.stamp_ns) * 1e-9)
+        span = gap_s + self.predicted_s
+        if span > config.link_max_gap_s or self.frame_dt_s <= 0:
+            return None
+        lim = config.limits()
+        T = self.T_odom_sensor @ _scale_motion(self.delta, gap_s / self.frame_dt_s)
+        sig_m = 0.1 + config.link_speed_sigma_mps * span + lim.max_accel_mps2 / 6.0 * span**2
+        sig_rad = 0.01 + lim.max_rotation_rate_radps / 3.0 * span
+        return OdometryLink(T, np.array([sig_rad] * 3 + [sig_m] * 3), float(span))
+
+
+@dataclass
 class OdometryResult:
     """What :meth:`Odometry.register` returns for one scan.
 
     T_odom_sensor: (4, 4) corrected chain pose of the scan (at its stamp).
     points: (N, 3) deskewed, range-filtered scan points in the sensor frame.
     new_segment: True when this scan starts a new odometry frame (first scan, or a
-        restart after a failure); T_odom_sensor then is the new frame's origin.
-    failure: why the previous chain was abandoned ("speed", "rotation", "accel"), or "".
+        restart); T_odom_sensor then is the new frame's origin.
+    failure: why the previous chain was abandoned: "lost" (the scan contradicts
+        continuous motion: unlinked) or "diverged" (predictions for too long:
+        ``link`` set), or "".
     step_m: distance travelled since the previous scan (0 on a new segment).
+    confidence: "icp" (registered), "retried" (registered again from the prediction
+        after an implausible increment) or "predicted" (the prediction taken:
+        low confidence).
+    implausible: why the first registration was implausible ("speed", "rotation",
+        "accel"), or "".
+    link: on a "diverged" restart, the motion model's link to the previous piece.
     """
 
     T_odom_sensor: np.ndarray
@@ -211,6 +383,9 @@ class OdometryResult:
     new_segment: bool
     failure: str = ""
     step_m: float = 0.0
+    confidence: str = "icp"
+    implausible: str = ""
+    link: OdometryLink | None = None
 
 
 def _so3_log(R: np.ndarray) -> np.ndarray:
@@ -365,7 +540,9 @@ class Odometry:
         self._R_sensor_imu = Rotation.from_euler("xyz", rpy, degrees=True).as_matrix() if any(rpy) else None
         self._last_imu_ns: int | None = None
         self.T_odom_sensor = np.eye(4)
-        self.stats: dict[str, int] = {"gyro_tilts": 0, "imu_corrections": 0, "ground_corrections": 0, "failures": 0}
+        self.limits = self.config.limits()
+        self.stats: dict[str, int] = {"gyro_tilts": 0, "imu_corrections": 0, "ground_corrections": 0, "failures": 0,
+                                      "implausible": 0, "retried": 0, "predicted": 0}
         self.gyro_bias_radps = np.zeros(3)  # estimated by the tilt loop; a property of the IMU, kept over resets
         self._reset_state()
 
@@ -399,11 +576,21 @@ class Odometry:
         self._imu_count = 0
         self._speeds: deque = deque(maxlen=10)  # (t_s, speed) of the last scans
         self._chain = np.eye(4)  # corrected pose of the last scan's mid-sweep frame
+        self._chain_delta = np.eye(4)  # the chain's last increment (mid-sweep frames)
+        self._predicted_s = 0.0  # time on predictions in a row
 
     def reset(self) -> None:
         """Forget the odometry (a new odometry frame starts with the next scan)."""
         self._reset_state()
         self.T_odom_sensor = np.eye(4)
+
+    def motion_state(self) -> MotionState | None:
+        """The chain's last scan, for a link to the piece after a restart (None before
+        two scans: no velocity yet)."""
+        if self._num_frames < 2 or self._prev_stamp_ns is None or not self._frame_dt_s:
+            return None
+        return MotionState(self._prev_stamp_ns, self.T_odom_sensor.copy(), self._chain_delta.copy(),
+                           float(self._frame_dt_s), self._predicted_s)
 
     # ------------------------------------------------------------------ inputs
     def add_imu(self, sample: ImuSample) -> None:
@@ -453,31 +640,37 @@ class Odometry:
             offset_s = c.deskew_reference_s - t_mid
             if self._num_frames >= 2 and period:
                 points = deskew_points(points, times, kiss.last_delta, period, t_mid)
-        frame, _ = kiss.register_frame(points, np.empty(0))
-        T_kiss = np.asarray(kiss.last_pose, dtype=np.float64)
+        frame = kiss.preprocessor.preprocess(points, np.empty(0), kiss.last_delta)  # range crop only
+        source, frame_down = kiss.voxelize(frame)
+        sigma = kiss.adaptive_threshold.get_threshold()
+        guess = kiss.last_pose @ kiss.last_delta
+        T_kiss = kiss.registration.align_points_to_map(points=source, voxel_map=kiss.local_map,
+                                                       initial_guess=guess, max_correspondance_distance=3 * sigma,
+                                                       kernel=sigma)
+        implausible = self._implausible(T_kiss, dt)
+        confidence = "icp"
+        if implausible:
+            self.stats["implausible"] += 1
+            if not c.keep_chain:
+                return self._restart(scan, implausible, implausible)
+            T_kiss, confidence, lost = self._recover(source, guess, T_kiss, stamp, dt)
+            if lost:
+                return self._restart(scan, lost, implausible)
+        if confidence != "predicted" and c.degeneracy_ratio > 0 and self._num_frames >= 2:
+            T_kiss = self._remap_degenerate(source, T_kiss, self._prediction(guess, stamp))
+        if confidence == "predicted":
+            self._predicted_s += dt or 0.0
+            if self._predicted_s > c.max_predicted_s:
+                return self._restart(scan, "diverged", implausible)
+        else:
+            self._predicted_s = 0.0
+            kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ T_kiss)
+        kiss.local_map.update(frame_down, T_kiss)
+        kiss.last_delta = np.linalg.inv(kiss.last_pose) @ T_kiss
+        kiss.last_pose = T_kiss
         delta = np.linalg.inv(self._kiss_prev) @ T_kiss
-
-        failure = ""
         if dt is not None and dt > 0:
-            speed = float(np.linalg.norm(delta[:3, 3])) / dt
-            rot = float(np.linalg.norm(_so3_log(delta[:3, :3]))) / dt
-            if speed > c.max_speed_mps:
-                failure = "speed"
-            elif rot > c.max_rotation_rate_radps:
-                failure = "rotation"
-            elif (
-                self._num_frames >= 10
-                and abs(speed - self._prev_speed) > c.max_accel_mps2 * dt + c.accel_slack_mps
-            ):
-                failure = "accel"
-            self._prev_speed = speed
-        if failure:
-            self.stats["failures"] += 1
-            log.warning("odometry failure (%s) at stamp %d: restarting KISS-ICP", failure, stamp)
-            self.reset()
-            res = self.register(scan)
-            res.failure = failure
-            return res
+            self._prev_speed = float(np.linalg.norm(delta[:3, 3])) / dt
 
         new_segment = self._num_frames == 0
         if new_segment:
@@ -493,6 +686,7 @@ class Odometry:
             T[:3, 3] = T_prev[:3, 3] + T_prev[:3, :3] @ t
             step = float(np.linalg.norm(t))
         T = self._correct_tilt(T, frame, stamp, dt, delta, step, new_segment, int(round(-offset_s * 1e9)))
+        self._chain_delta = inv_T(self._chain) @ T if not new_segment else np.eye(4)
         self._chain = T
         # from the mid-sweep frame to the stamp's frame
         if offset_s != 0.0 and period:
@@ -510,7 +704,110 @@ class Odometry:
         self._num_frames += 1
         self.T_odom_sensor = T_stamp
         self._imu.drop_before(stamp - int(2e9))
-        return OdometryResult(T_odom_sensor=T_stamp.copy(), points=frame, new_segment=new_segment, step_m=step)
+        return OdometryResult(T_odom_sensor=T_stamp.copy(), points=frame, new_segment=new_segment, step_m=step,
+                              confidence=confidence, implausible=implausible)
+
+    # ------------------------------------------------------------------ plausibility
+    def _implausible(self, T_kiss: np.ndarray, dt: float | None) -> str:
+        """Why KISS-ICP's pose T_kiss is an increment the vehicle cannot make, or ""."""
+        if dt is None or dt <= 0:
+            return ""
+        lim = self.limits
+        delta = np.linalg.inv(self._kiss_prev) @ T_kiss
+        speed = float(np.linalg.norm(delta[:3, 3])) / dt
+        if speed > lim.max_speed_mps:
+            return "speed"
+        if float(np.linalg.norm(_so3_log(delta[:3, :3]))) / dt > lim.max_rotation_rate_radps:
+            return "rotation"
+        accel_limit_mps = lim.max_accel_mps2 * dt + self.config.accel_slack_mps
+        if self._num_frames >= 10 and abs(speed - self._prev_speed) > accel_limit_mps:
+            return "accel"
+        return ""
+
+    def _prediction(self, guess: np.ndarray, stamp: int) -> np.ndarray:
+        """KISS-ICP pose predicted for this scan: constant velocity, the rotation the
+        gyro's where it has samples of the interval."""
+        if self._prev_stamp_ns is None or not self._imu_active(stamp):
+            return guess
+        dR = self._imu.rotation_between(self._prev_stamp_ns, stamp, self.gyro_bias_radps)
+        if dR is None:
+            return guess
+        out = guess.copy()
+        out[:3, :3] = self._kiss.last_pose[:3, :3] @ dR
+        return out
+
+    def _remap_degenerate(self, source: np.ndarray, T_icp: np.ndarray, T_pred: np.ndarray) -> np.ndarray:
+        """ICP's pose with its translation along a degenerate direction taken from the prediction."""
+        from scipy.spatial import cKDTree
+
+        if len(source) < 50:
+            return T_icp
+        pts = source[:: max(1, len(source) // 1500)]  # the information's direction, not its size: 1500 suffice
+        _, nn = cKDTree(source).query(pts, k=8)
+        nb = source[nn]  # (N, 8, 3)
+        d = nb - nb.mean(axis=1, keepdims=True)
+        w, v = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d))
+        planar = w[:, 0] < 0.1 * w[:, 1]  # a surface, not a line or a blob
+        normals = v[planar, :, 0]  # (M, 3), sensor frame
+        if len(normals) < 30:
+            return T_icp
+        lam, vec = np.linalg.eigh(normals.T @ normals)
+        if lam[0] >= self.config.degeneracy_ratio * lam[1]:
+            return T_icp
+        self.stats["degenerate"] = self.stats.get("degenerate", 0) + 1
+        axis = T_icp[:3, :3] @ vec[:, 0]  # the weak axis, from the sensor frame into KISS-ICP's map frame
+        out = T_icp.copy()
+        out[:3, 3] += axis * float(axis @ (T_pred[:3, 3] - T_icp[:3, 3]))
+        return out
+
+    def _fitness(self, source: np.ndarray, poses: list[np.ndarray]) -> list[float]:
+        """Share of the scan's points (sensor frame) within fitness_radius_m of a
+        local-map point, for each pose. Only points 0.5 m or more above the scan's
+        lowest tenth count: the ground fits anywhere on a street and would hide a jump."""
+        from scipy.spatial import cKDTree
+
+        cloud = np.asarray(self._kiss.local_map.point_cloud())
+        if len(source):
+            source = source[source[:, 2] > np.percentile(source[:, 2], 10.0) + 0.5]
+        if len(cloud) == 0 or len(source) == 0:
+            return [0.0 for _ in poses]
+        tree = cKDTree(cloud)
+        r = self.config.fitness_radius_m
+        return [float(np.mean(tree.query(transform_points(T, source), distance_upper_bound=r)[0] <= r))
+                for T in poses]
+
+    def _recover(self, source: np.ndarray, guess: np.ndarray, T_icp: np.ndarray, stamp: int,
+                 dt: float | None) -> tuple[np.ndarray, str, str]:
+        """After an implausible registration: (KISS pose, confidence, "" or "lost")."""
+        c = self.config
+        pred = self._prediction(guess, stamp)
+        tight = min(c.retry_max_correspondence_m, 3 * self._kiss.adaptive_threshold.get_threshold())
+        T_retry = self._kiss.registration.align_points_to_map(
+            points=source, voxel_map=self._kiss.local_map, initial_guess=pred,
+            max_correspondance_distance=tight, kernel=tight / 3.0)
+        retry_ok = not self._implausible(T_retry, dt)
+        T_keep = T_retry if retry_ok else pred
+        fit_keep, fit_icp = self._fitness(source, [T_keep, T_icp])
+        if fit_keep >= c.min_fitness and fit_keep >= c.keep_fitness_ratio * fit_icp:
+            self.stats["retried" if retry_ok else "predicted"] += 1
+            return T_keep, "retried" if retry_ok else "predicted", ""
+        log.warning("odometry lost at stamp %d: fitness %.2f near the prediction, %.2f at ICP's jump", stamp,
+                    fit_keep, fit_icp)
+        return T_icp, "icp", "lost"
+
+    def _restart(self, scan: Scan, failure: str, implausible: str) -> OdometryResult:
+        """Restart KISS-ICP on this scan; a "diverged" chain is linked to the new one."""
+        state = self.motion_state() if failure == "diverged" else None
+        self.stats["failures"] += 1
+        log.warning("odometry %s at stamp %d: restarting KISS-ICP%s", failure, int(scan.stamp_ns),
+                    " (linked)" if state is not None else "")
+        self.reset()
+        res = self.register(scan)
+        res.failure, res.implausible = failure, implausible
+        if state is not None:
+            # the predicted scans since the last registration already count in state.predicted_s
+            res.link = state.link_to(int(scan.stamp_ns), self.config)
+        return res
 
     # ------------------------------------------------------------------ gravity
     def _gyro_tilt(self, T: np.ndarray, t0_ns: int, t1_ns: int) -> np.ndarray:

@@ -17,10 +17,18 @@ registry -> bounded store of the downsampled sub-maps the server may request.
 Bad input never raises out of :meth:`AgentPipeline.add_scan`: the scan is
 skipped and counted in ``stats["skipped_<reason>"]`` (reasons: malformed, empty,
 too_few_points, nonfinite, absurd_range, duplicate_stamp, backwards_stamp,
-time_jump, internal_error). An odometry failure or a time jump ends the current
-segment (its pending keyframes are extracted and returned) and the next scan
-starts a new one: the first segment is named ``agent_id``, later ones
-``f"{agent_id}#1"``, ``f"{agent_id}#2"``, ...  Ids the server already holds
+time_jump, internal_error). An implausible registration does not end a segment
+(automerge_core.agent.odometry keeps the chain on the motion model's prediction).
+A lost odometry chain or a time jump ends the current segment (its pending
+keyframes are extracted and returned) and the next scan starts a new one: the
+first segment is named ``agent_id``, later ones ``f"{agent_id}#1"``,
+``f"{agent_id}#2"``, ... Where the motion model can bridge the break (a chain
+that ran on predictions for too long, a stamp gap of up to
+``odometry.link_max_gap_s``), the new segment's first keyframe carries a
+:class:`~automerge_core.types.SegmentLink` to the previous one, so the server
+keeps the pieces of one recording together; a chain that the data contradicts
+("lost": a kidnapping), a clock reset or an internal error start an unlinked
+piece. Ids the server already holds
 from an earlier run of the same robot are skipped (:meth:`AgentPipeline.reserve_segment_ids`)
 or moved away from (:meth:`AgentPipeline.rename_segment`), so a restarted
 robot never mixes its new data into an old segment.
@@ -41,14 +49,14 @@ from automerge_core.geometry import principal_yaw, rot_z
 from automerge_core.link.segment_ids import segment_index as index_of_segment
 from automerge_core.link.segment_ids import segment_name
 from automerge_core.link.sync import SensorSync, SyncConfig
-from automerge_core.agent.odometry import GravityConfig, Odometry, OdometryConfig
+from automerge_core.agent.odometry import GravityConfig, MotionState, Odometry, OdometryConfig, OdometryLink
 from automerge_core.agent.submap import (
     KeyframeConfig,
     SubmapBuilder,
     SubmapConfig,
     SubmapStore,
 )
-from automerge_core.types import ImuSample, Keyframe, Scan
+from automerge_core.types import ImuSample, Keyframe, Scan, SegmentLink
 
 __all__ = [
     "AgentConfig",
@@ -175,6 +183,8 @@ class AgentPipeline:
         self._last_stamp_ns: int | None = None
         self._backwards_run = 0
         self._break_pending = False
+        self._gap_from: tuple[str, MotionState] | None = None  # a time jump's chain, linked at the next scan
+        self._pending_link: SegmentLink | None = None  # for the current segment's first keyframe
 
     # ------------------------------------------------------------------ public
     @property
@@ -228,7 +238,10 @@ class AgentPipeline:
         try:
             reason, cleaned = self._sanitize(scan)
             if reason == "time_jump":
+                state = self.odometry.motion_state() if self._builder is not None else None
+                segment = self.segment_id
                 out += self._end_segment()
+                self._gap_from = (segment, state) if state is not None else None
             if cleaned is None:  # (a reason given)
                 return self._skip(reason, out)
             if self._break_pending:
@@ -365,9 +378,23 @@ class AgentPipeline:
         self.distance_m = 0.0
         return builder
 
+    def _link_new_segment(self, previous: str, link: OdometryLink | None, carried: SegmentLink | None) -> None:
+        """Set the link of the segment just started to ``previous``. A previous piece
+        that made no keyframe is skipped: its own link (``carried``) is composed with
+        this one, so the link always names a segment the server holds."""
+        self._pending_link = None
+        if link is None:
+            return
+        T, sig = link.T_prev_odom, link.sigmas
+        if carried is not None:  # previous made no keyframe: link to its predecessor instead
+            previous, T, sig = carried.from_segment, carried.T_prev_odom @ T, np.hypot(carried.sigmas, sig)
+        self._pending_link = SegmentLink(previous, T.copy(), np.asarray(sig, dtype=np.float64).copy())
+        self._count("segments_linked")
+
     def _end_segment(self, *, reset_odometry: bool = True) -> list[Keyframe]:
         """Close the current segment: pending keyframes out, odometry restarted."""
         self._break_pending = False
+        self._gap_from = None
         if self._builder is None:
             return []
         t0 = time.perf_counter()
@@ -385,11 +412,28 @@ class AgentPipeline:
         t1 = time.perf_counter()
         self.timings_s["odometry"] += t1 - t0
         out: list[Keyframe] = []
+        if res.implausible:
+            self._count(f"odometry_implausible_{res.implausible}")
+        if res.confidence != "icp":
+            self._count(f"odometry_{res.confidence}")
+        previous = self.segment_id
+        link: OdometryLink | None = None
         if res.failure:
             self._count(f"odometry_failure_{res.failure}")
             # the odometry already restarted on this scan: keep that, close the old chain
+            link = res.link
             out += self._end_segment(reset_odometry=False)
-        builder = self._builder if self._builder is not None else self._start_segment()
+        elif self._builder is None and self._gap_from is not None:  # the first scan after a time jump
+            previous, state = self._gap_from
+            link = state.link_to(scan.stamp_ns, self.config.odometry)
+        if self._builder is None:
+            started = self._segment_index >= 0
+            builder = self._start_segment()
+            if started:  # a link still pending belongs to a previous piece that made no keyframe
+                self._link_new_segment(previous, link, self._pending_link)
+            self._gap_from = None
+        else:
+            builder = self._builder
         self.T_odom_sensor = res.T_odom_sensor
         self.stats["scans_used"] += 1
         t1 = time.perf_counter()
@@ -428,7 +472,9 @@ class AgentPipeline:
                 model=self.descriptor.model_id,
                 yaw_hint_rad=principal_yaw(submap),
                 submap=wire,
+                link=self._pending_link,
             )
+            self._pending_link = None
             self.timings_s["submap"] += time.perf_counter() - t1
             self.stats["keyframes"] += 1
             out.append(kf)

@@ -121,21 +121,31 @@ def descriptor_tag(
     model: str,
     descriptor: np.ndarray,
     yaw_hint_rad: float,
+    link_from_segment: str = "",
+    link_pose: Sequence[float] = (),
+    link_covariance: Sequence[float] = (),
 ) -> bytes:
     """HMAC-SHA256 over the descriptor's wire fields.
 
     pose: position x, y, z and orientation x, y, z, w as sent (float64), so the
-    tag does not depend on a pose -> matrix -> pose round trip.
+    tag does not depend on a pose -> matrix -> pose round trip. The segment link's
+    fields (pose as 7 values, covariance as 36) are covered when the link is set;
+    a keyframe without one signs as before links existed.
     """
     if len(pose) != 7:
         raise ValueError("pose must hold 7 values (x, y, z, qx, qy, qz, qw)")
     desc = np.ascontiguousarray(descriptor, dtype="<f4")
-    body = b"".join((
+    parts = [
         _VERSION, _text(agent_id), _text(segment_id), struct.pack("<Qq", int(index), int(stamp_ns)),
         struct.pack("<7d", *map(float, pose)), struct.pack("<d", float(distance_m)), _text(model),
         struct.pack("<I", desc.size), desc.tobytes(), struct.pack("<f", float(yaw_hint_rad)),
-    ))
-    return hmac.new(key, body, hashlib.sha256).digest()
+    ]
+    if link_from_segment:
+        if len(link_pose) != 7 or len(link_covariance) != 36:
+            raise ValueError("a link needs a 7-value pose and a 36-value covariance")
+        parts += [b"link", _text(link_from_segment), struct.pack("<7d", *map(float, link_pose)),
+                  struct.pack("<36d", *map(float, link_covariance))]
+    return hmac.new(key, b"".join(parts), hashlib.sha256).digest()
 
 
 def verify_tag(key: bytes, tag: bytes, **fields) -> bool:

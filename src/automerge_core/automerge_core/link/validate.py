@@ -27,6 +27,9 @@ keyframe is checked here before anything is stored, and a rejected one raises
     zero_descriptor      (near) zero vector
     not_unit_descriptor  norm not within ``unit_tolerance`` of 1
     bad_yaw_hint         infinite yaw hint (NaN means "none" and is accepted)
+    bad_link             a segment link that names no other segment of the same agent,
+                         or whose pose or sigmas are not a rigid transform and six
+                         positive finite std-devs
     ==================== ===========================================================
 
 :func:`check_in_segment`
@@ -61,7 +64,7 @@ import numpy as np
 
 from automerge_core.errors import InputError
 from automerge_core.link.segment_ids import InvalidIdError, agent_of, parse_segment_id
-from automerge_core.types import Keyframe
+from automerge_core.types import Keyframe, SegmentLink
 
 __all__ = [
     "KeyframeLimits",
@@ -229,8 +232,28 @@ def _check_keyframe(kf: Any, limits: KeyframeLimits, allowed_agents: Collection[
     if math.isinf(yaw):
         raise Rejection("bad_yaw_hint", f"yaw hint {yaw}")
     submap = None if kf.submap is None else np.asarray(kf.submap, dtype=np.float32)
+    link = getattr(kf, "link", None)
     return Keyframe(seg, int(index), int(stamp), T, float(distance), desc / np.linalg.norm(desc), name, yaw,
-                    submap)
+                    submap, None if link is None else _check_link(link, seg, limits))
+
+
+def _check_link(link: Any, seg: str, limits: KeyframeLimits) -> SegmentLink:
+    prev = link.from_segment
+    try:
+        parse_segment_id(prev)
+    except InvalidIdError as exc:
+        raise Rejection("bad_link", f"from_segment: {exc}") from None
+    if prev == seg or agent_of(prev) != agent_of(seg):
+        raise Rejection("bad_link", f"{prev!r} is not another segment of agent {agent_of(seg)!r}")
+    T = np.asarray(link.T_prev_odom, dtype=np.float64)
+    try:
+        _check_pose(T, limits)
+    except Rejection as exc:
+        raise Rejection("bad_link", f"T_prev_odom: {exc}") from None
+    sig = np.asarray(link.sigmas, dtype=np.float64)
+    if sig.shape != (6,) or not np.all(np.isfinite(sig)) or np.any(sig <= 0):
+        raise Rejection("bad_link", "sigmas are not six positive finite std-devs")
+    return SegmentLink(prev, T, sig)
 
 
 def _check_pose(T: np.ndarray, limits: KeyframeLimits) -> None:

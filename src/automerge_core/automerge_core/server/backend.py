@@ -91,13 +91,18 @@ class BackendConfig:
 
 @dataclass
 class ClosureFactor:
-    """Measured T_kfA_kfB between keyframe idx_a of seg_a and idx_b of seg_b."""
+    """Measured T_kfA_kfB between keyframe idx_a of seg_a and idx_b of seg_b.
+
+    sigmas: (6,) std-devs [rx, ry, rz, x, y, z] of this measurement, or None for the
+    configured closure sigmas (a segment link's motion model is much weaker).
+    """
 
     seg_a: str
     idx_a: int
     seg_b: str
     idx_b: int
     T_a_b: np.ndarray
+    sigmas: np.ndarray | None = None
 
     def key(self) -> tuple[str, int, str, int]:
         return (self.seg_a, self.idx_a, self.seg_b, self.idx_b)
@@ -242,17 +247,20 @@ class PoseGraphBackend:
             and st.groups == groups_n
             and all(len(odom[s]) >= st.n[s] for s in odom) and st.closures <= keys
         )
-        odom_noise, closure_noise, prior_noise, robust = self._noises()
+        odom_noise, base_noise, prior_noise, robust = self._noises()
         closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
 
-        def carried_noise(T_lever: np.ndarray):
+        def carried_noise(T_lever: np.ndarray, sigmas: np.ndarray | None):
             """The closure noise of a keyframe at T_lever in a variable's frame: the error
             whitened as at the keyframe (Log(X^-1 E X) = Ad_{X^-1} Log(E))."""
-            R = np.diag(1.0 / closure_sigmas) @ gtsam.Pose3(T_lever).inverse().AdjointMap()
+            sig = closure_sigmas if sigmas is None else sigmas
+            R = np.diag(1.0 / sig) @ gtsam.Pose3(T_lever).inverse().AdjointMap()
             return gtsam.noiseModel.Robust.Create(robust, gtsam.noiseModel.Gaussian.SqrtInformation(R))
 
         def add_closure(graph, st: _State, c: ClosureFactor) -> None:
             a, b = c.seg_a, c.seg_b
+            closure_noise = base_noise if c.sigmas is None else gtsam.noiseModel.Robust.Create(
+                robust, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(c.sigmas, dtype=np.float64)))
             ga, gb = group_of.get(a), group_of.get(b)
             if ga is not None and gb is None:
                 if b not in fixed:  # group - free: T_map_b = G P_a T_a_b
@@ -261,8 +269,8 @@ class PoseGraphBackend:
                         gtsam.Pose3(groups[ga][a][c.idx_a] @ c.T_a_b), closure_noise))
                 else:  # group - fixed: F_b = G P_a T_a_b
                     Q = groups[ga][a][c.idx_a] @ c.T_a_b
-                    graph.add(gtsam.PriorFactorPose3(self._group_key(st, ga),
-                                                     gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(Q)), carried_noise(Q)))
+                    graph.add(gtsam.PriorFactorPose3(self._group_key(st, ga), gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(Q)),
+                                                     carried_noise(Q, c.sigmas)))
             elif gb is not None:
                 if a not in fixed and ga is None:  # free - group: T_map_a = G P_b T_a_b^-1
                     graph.add(gtsam.BetweenFactorPose3(
@@ -273,10 +281,10 @@ class PoseGraphBackend:
                     Pa = fixed[a][c.idx_a] if ga is None else groups[ga][a][c.idx_a]
                     M = gtsam.Pose3(Pa @ c.T_a_b @ inv_T(Pb))
                     if ga is None:
-                        graph.add(gtsam.PriorFactorPose3(self._group_key(st, gb), M, carried_noise(Pb)))
+                        graph.add(gtsam.PriorFactorPose3(self._group_key(st, gb), M, carried_noise(Pb, c.sigmas)))
                     else:
                         graph.add(gtsam.BetweenFactorPose3(self._group_key(st, ga), self._group_key(st, gb),
-                                                           M, carried_noise(Pb)))
+                                                           M, carried_noise(Pb, c.sigmas)))
             elif a in fixed:  # T_map_b = T_map_a(fixed) T_a_b
                 graph.add(gtsam.PriorFactorPose3(self._key(st.slots[b], c.idx_b),
                                                  gtsam.Pose3(fixed[a][c.idx_a] @ c.T_a_b), closure_noise))

@@ -143,8 +143,27 @@ def _merge_back(parts: list[list[int]], W: np.ndarray, deg: np.ndarray, ratio: f
 
 
 def spectral_clusters(nodes: list[str], weights: dict[tuple[str, str], float],
-                      config: ClusteringConfig) -> list[list[str]]:
-    """Clusters of segments (sorted lists, ordered by smallest id)."""
+                      config: ClusteringConfig, tied: list[tuple[str, str]] | None = None) -> list[list[str]]:
+    """Clusters of segments (sorted lists, ordered by smallest id).
+
+    tied: pairs that always share a cluster (the pieces of one recording, linked
+    across an odometry restart): each connected set of tied segments is clustered
+    as one node, whose weights to the others are its members' summed. A recording
+    is one trajectory; the normalised cut must not cut it where its odometry broke.
+    """
+    if tied:
+        groups = connected_components(nodes, {pair: 1.0 for pair in tied})
+        rep = {m: g[0] for g in groups for m in g}
+        contracted: dict[tuple[str, str], float] = {}
+        for (a, b), w in weights.items():
+            ra, rb = rep.get(a, a), rep.get(b, b)
+            if ra != rb and w > 0:
+                key = (min(ra, rb), max(ra, rb))
+                contracted[key] = contracted.get(key, 0.0) + w
+        group_of = {g[0]: g for g in groups}
+        out_tied = [sorted(m for r in c for m in group_of[r])
+                    for c in spectral_clusters([g[0] for g in groups], contracted, config)]
+        return sorted(out_tied, key=lambda c: c[0])
     out: list[list[str]] = []
     for comp in connected_components(nodes, weights):
         if len(comp) == 1:

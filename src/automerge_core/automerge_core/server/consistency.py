@@ -10,20 +10,26 @@ Each round takes the accepted overlaps not contradicted so far (the live ones):
             the round repeats; none either: done.
 
 So a merge made on weak early evidence is undone when later overlaps contradict it.
+
+Segment links (the pieces of one recording, automerge_core.server.graph.LinkEdge) tie
+their segments into one node of the clustering and enter the graphs as weak
+factors; a link whose residual in the optimized graph exceeds the tolerance and
+three of its own position sigmas is contradicted too (the evidence says the pieces
+cannot join like this), and the round repeats without it.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight, spectral_clusters
-from automerge_core.server.graph import GraphSolution
+from automerge_core.server.graph import GraphSolution, LinkEdge
 from automerge_core.server.verify import Candidate
 
 __all__ = ["Consensus", "consistency_rounds"]
 
-Solve = Callable[[list[list[str]], list[int], list[Candidate]], GraphSolution]
+Solve = Callable[[list[list[str]], list[int], list[Candidate], dict[int, LinkEdge]], GraphSolution]
 
 
 @dataclass
@@ -42,22 +48,32 @@ class Consensus:
     solution: GraphSolution
     accepted: list[int]
     contradicted: dict[int, str]
+    links_contradicted: dict[int, str] = field(default_factory=dict)
 
 
 def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solve, clustering: ClusteringConfig,
-                       *, tolerance_m: float, max_rounds: int, ambiguity_ratio: float) -> Consensus:
+                       *, tolerance_m: float, max_rounds: int, ambiguity_ratio: float,
+                       links: list[LinkEdge] | None = None) -> Consensus:
     """Up to ``max_rounds`` drop-and-recluster rounds (plus the final solve) over the candidates."""
     accepted = [k for k, c in enumerate(candidates) if c.accepted]
     contradicted: dict[int, str] = {}
+    links_contradicted: dict[int, str] = {}
     by_residual: list[int] = []  # the contradicted ones the optimized graphs disagree with
     for round_ in range(max_rounds + 1):
         live = [k for k in accepted if k not in contradicted]
+        live_links = {j: ln for j, ln in enumerate(links or []) if j not in links_contradicted}
         weights = _pair_weights(candidates, live, clustering)
-        clusters = spectral_clusters(segs, weights, clustering)
-        solution = solve(clusters, live, candidates)
+        clusters = spectral_clusters(segs, weights, clustering, [(ln.seg_a, ln.seg_b) for ln in live_links.values()])
+        solution = solve(clusters, live, candidates, live_links)
         weakest = _weakest_disagreeing(candidates, live, clusters, solution.residuals_m, tolerance_m, clustering)
         if round_ == max_rounds:
             break
+        broken = {j: r for j, r in solution.link_residuals_m.items()
+                  if r > max(tolerance_m, 3.0 * float(live_links[j].sigmas[3:].max()))}
+        if broken:
+            for j, r in broken.items():
+                links_contradicted[j] = f"contradicted by its cluster (residual {r:.1f} m)"
+            continue
         if weakest:
             for _, neg_r, k in weakest.values():
                 contradicted[k] = f"contradicted by its cluster (median residual {-neg_r:.1f} m)"
@@ -72,7 +88,7 @@ def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solv
             if seg is not None:
                 contradicted[k] = f"ambiguous: {seg}'s overlaps place it inconsistently"
     cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
-    return Consensus(clusters, cluster_of, weights, solution, accepted, contradicted)
+    return Consensus(clusters, cluster_of, weights, solution, accepted, contradicted, links_contradicted)
 
 
 def _weight(c: Candidate, clustering: ClusteringConfig) -> float:

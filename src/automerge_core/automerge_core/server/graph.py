@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -31,13 +31,29 @@ from automerge_core.server.segments import SegmentArrays
 from automerge_core.server.store import KeyframeStore
 from automerge_core.server.verify import Candidate
 
-__all__ = ["ClusterGraphs", "GraphSolution", "Frozen"]
+__all__ = ["ClusterGraphs", "GraphSolution", "Frozen", "LinkEdge"]
 
 log = logging.getLogger(__name__)
 
 # anchor (map frame) -> frozen segment -> (T_map_odom, (n, 4, 4) T_map_keyframe)
 Frozen = dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]
 _Edge = tuple[OverlapHypothesis, np.ndarray, int]  # hypothesis, T_a_b, candidate index
+
+
+@dataclass(frozen=True)
+class LinkEdge:
+    """A segment link the server holds (automerge_core.types.SegmentLink): seg_b continues
+    seg_a; T_a_b: T_odomA_odomB, the motion model's; sigmas: (6,) [rx, ry, rz, x, y, z].
+
+    In a cluster's graph it is one between-factor from seg_a's last keyframe to seg_b's
+    first, with the link's own (weak) sigmas; the spanning tree uses it only where no
+    overlap places seg_b.
+    """
+
+    seg_a: str
+    seg_b: str
+    T_a_b: np.ndarray
+    sigmas: np.ndarray
 
 
 @dataclass
@@ -54,6 +70,7 @@ class GraphSolution:
     poses: dict[str, np.ndarray]
     residuals_m: dict[int, float]
     frozen: Frozen
+    link_residuals_m: dict[int, float] = field(default_factory=dict)  # link index -> residual [m]
 
 
 class ClusterGraphs:
@@ -73,35 +90,49 @@ class ClusterGraphs:
         s = self.segments[seg]
         return s.T[: s.n]
 
-    def solve(self, clusters: list[list[str]], live: list[int], candidates: list[Candidate]) -> GraphSolution:
-        """Pose graphs of the clusters from the ``live`` candidates (accepted, not contradicted)."""
+    def solve(self, clusters: list[list[str]], live: list[int], candidates: list[Candidate],
+              links: dict[int, LinkEdge] | None = None) -> GraphSolution:
+        """Pose graphs of the clusters from the ``live`` candidates (accepted, not contradicted)
+        and the live segment links (index -> link)."""
         T_map_odom: dict[str, np.ndarray] = {}
         frozen_out: Frozen = {}
         poses: dict[str, np.ndarray] = {}
         residuals: dict[int, float] = {}
+        link_residuals: dict[int, float] = {}
         cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
         per_cluster: dict[int, list[int]] = {}
         for k in live:
             h = candidates[k].hypothesis
             if cluster_of[h.seg_a] == cluster_of[h.seg_b]:
                 per_cluster.setdefault(cluster_of[h.seg_a], []).append(k)
+        links_of: dict[int, dict[int, LinkEdge]] = {}
+        for j, ln in (links or {}).items():
+            if ln.seg_a in cluster_of and cluster_of[ln.seg_a] == cluster_of.get(ln.seg_b):
+                links_of.setdefault(cluster_of[ln.seg_a], {})[j] = ln
         anchors = set()
         for c, members in enumerate(clusters):
-            if len(members) == 1 or c not in per_cluster:
+            if len(members) == 1 or (c not in per_cluster and c not in links_of):
                 for s in members:
                     T_map_odom[s] = np.eye(4)
                     poses[s] = self._odometry(s).copy()
                 continue
             anchors.add(members[0])
-            edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster[c]]
-            self._solve_cluster(members, edges, T_map_odom, poses, residuals, frozen_out)
+            edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster.get(c, [])]
+            self._solve_cluster(members, edges, T_map_odom, poses, residuals, frozen_out,
+                                links_of.get(c, {}), link_residuals)
         self.backend.keep_only(anchors)
-        return GraphSolution(T_map_odom, poses, residuals, frozen_out)
+        return GraphSolution(T_map_odom, poses, residuals, frozen_out, link_residuals)
+
+    def _link_factor(self, ln: LinkEdge) -> ClosureFactor:
+        """The link as a between-factor of seg_a's last keyframe and seg_b's first."""
+        Ta, Tb = self._odometry(ln.seg_a), self._odometry(ln.seg_b)
+        return ClosureFactor(ln.seg_a, len(Ta) - 1, ln.seg_b, 0, inv_T(Ta[-1]) @ ln.T_a_b @ Tb[0], ln.sigmas)
 
     def _solve_cluster(self, members: list[str], edges: list[_Edge], T_map_odom: dict[str, np.ndarray],
-                       poses: dict[str, np.ndarray], residuals: dict[int, float], frozen_out: Frozen) -> None:
+                       poses: dict[str, np.ndarray], residuals: dict[int, float], frozen_out: Frozen,
+                       links: dict[int, LinkEdge], link_residuals: dict[int, float]) -> None:
         anchor = members[0]
-        init, tree = _spanning_tree(anchor, members, edges, self.clustering)
+        init, tree = _spanning_tree(anchor, members, edges, self.clustering, list(links.values()))
         in_graph = _graph_edges(edges, tree, self.max_graph_overlaps_per_segment, self.clustering)
         own, others = self._frozen_in(anchor, members)
         frozen = dict(own)
@@ -129,6 +160,8 @@ class ClusterGraphs:
                 continue
             factors += mine
             owner.update((f.key(), k) for f in mine)
+        link_factors = {j: self._link_factor(ln) for j, ln in links.items()}
+        factors += link_factors.values()
         sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in own.items()},
                                  {f: {s: P for s, (_, P) in segs.items()} for f, segs in others.items()},
                                  init_group)
@@ -143,7 +176,10 @@ class ClusterGraphs:
             frozen_out[anchor] = held
         by_overlap: dict[int, list[float]] = {}
         for key, r in sol.residuals_m.items():
-            by_overlap.setdefault(owner[key], []).append(r)
+            if key in owner:
+                by_overlap.setdefault(owner[key], []).append(r)
+        for j, f in link_factors.items():
+            link_residuals[j] = sol.residuals_m.get(f.key(), closure_residual_m(sol.poses, f))
         for k, mine in left_out:  # judged by the poses the graph settled on
             by_overlap[k] = [closure_residual_m(sol.poses, f) for f in mine]
         for k, rs in by_overlap.items():
@@ -217,14 +253,16 @@ def _graph_edges(edges: list[_Edge], tree: set[int], per_segment: int, ccfg: Clu
     return keep
 
 
-def _spanning_tree(anchor: str, members: list[str], edges: list[_Edge],
-                   ccfg: ClusteringConfig) -> tuple[dict[str, np.ndarray], set[int]]:
+def _spanning_tree(anchor: str, members: list[str], edges: list[_Edge], ccfg: ClusteringConfig,
+                   links: list[LinkEdge] | None = None) -> tuple[dict[str, np.ndarray], set[int]]:
     """Initial T_map_odom per member from the anchor along the maximum-weight spanning
-    tree, and the tree's overlap indices."""
+    tree, and the tree's overlap indices. Segment links (weaker than any registered
+    overlap) place a member only where no overlap reaches it."""
     T = {anchor: np.eye(4)}
     used: set[int] = set()
     ranked = sorted(edges, key=lambda e: (-overlap_weight(e[0].length_m, e[0].feature_distance, ccfg),
                                           e[0].seg_a, e[0].seg_b, e[0].direction))
+    ordered = sorted(links or [], key=lambda ln: (ln.seg_a, ln.seg_b))
     changed = True
     while changed and len(T) < len(members):
         changed = False
@@ -236,6 +274,17 @@ def _spanning_tree(anchor: str, members: list[str], edges: list[_Edge],
             else:
                 continue
             used.add(k)
+            changed = True
+            break
+        if changed:
+            continue
+        for ln in ordered:
+            if ln.seg_a in T and ln.seg_b not in T:
+                T[ln.seg_b] = T[ln.seg_a] @ ln.T_a_b
+            elif ln.seg_b in T and ln.seg_a not in T:
+                T[ln.seg_a] = T[ln.seg_b] @ inv_T(ln.T_a_b)
+            else:
+                continue
             changed = True
             break
     return T, used

@@ -17,7 +17,8 @@ module, and only recomputes what changed:
    hypotheses of the pairs that grew;
 2. verify hypotheses (:mod:`automerge_core.server.verify`): the registrations whose
    geometry just arrived, heaviest first (cached, also on disk);
-3. consistency rounds (:mod:`automerge_core.server.consistency`): weights, clusters,
+3. consistency rounds (:mod:`automerge_core.server.consistency`): weights, segment
+   links (the pieces of one recording stay in one cluster, joined by a weak factor), clusters,
    pose graphs (:mod:`automerge_core.server.graph`, iSAM2, incremental while a
    cluster keeps its members), contradictions: an overlap whose closures disagree
    with the rest of its cluster by more than ``consistency_tolerance_m`` is
@@ -47,7 +48,7 @@ from automerge_core.link.validate import KeyframeLimits, Rejection, check_geomet
 from automerge_core.server.backend import BackendConfig
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.consistency import Consensus, consistency_rounds
-from automerge_core.server.graph import ClusterGraphs
+from automerge_core.server.graph import ClusterGraphs, LinkEdge
 from automerge_core.server.lcd import LcdConfig, OverlapHypothesis, PairMatcher
 from automerge_core.server.records import ClosureRecord, MergeResult, OverlapRecord, ledger_record, overlap_records
 from automerge_core.server.registration import RegistrationConfig
@@ -188,6 +189,7 @@ class MergeServer:
         self._dim: int | None = self.store.get_meta("dim")
         self.stats: dict[str, int] = dict(self.store.get_meta("stats", {}))
         self._revision: int = int(self.store.get_meta("revision", 0))
+        self._link_edges: list[LinkEdge] = []
         replayed = self.store.keyframes()
         for kf in replayed:
             self._admit(kf)
@@ -410,12 +412,23 @@ class MergeServer:
         with self.store.transaction():
             self._store_hypotheses(pairs)
 
+    def _links(self, segs: list[str]) -> list[LinkEdge]:
+        """The segment links whose two segments both have keyframes (sorted by segment)."""
+        held = set(segs)
+        out = []
+        for seg in segs:
+            ln = self._segments[seg].link
+            if ln is not None and ln.from_segment in held:
+                out.append(LinkEdge(ln.from_segment, seg, ln.T_prev_odom, ln.sigmas))
+        return out
+
     def _consistency_rounds(self, segs: list[str], candidates: list[Candidate]) -> Consensus:
         """Step 3: weights, clusters, pose graphs and contradictions (automerge_core.server.consistency)."""
         cfg = self.config
+        self._link_edges = self._links(segs)
         return consistency_rounds(segs, candidates, self.graphs.solve, cfg.clustering,
                                   tolerance_m=cfg.consistency_tolerance_m, max_rounds=cfg.max_consistency_rounds,
-                                  ambiguity_ratio=cfg.ambiguity_ratio)
+                                  ambiguity_ratio=cfg.ambiguity_ratio, links=self._link_edges)
 
     def _settle_segments(self) -> None:
         """The keyframe counts of this update, against which the next tells what grew."""
@@ -440,9 +453,15 @@ class MergeServer:
         stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
         stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(candidates)  # not forgotten
         sol = consensus.solution
+        links: list[dict] = [{"from": ln.seg_a, "to": ln.seg_b, "sigma_m": round(float(ln.sigmas[3:].max()), 3),
+                  "accepted": j not in consensus.links_contradicted,
+                  "reason": consensus.links_contradicted.get(j, "")}
+                 for j, ln in enumerate(self._link_edges)]
+        stats["links"] = len(links)
+        stats["links_accepted"] = sum(1 for ln in links if ln["accepted"])
         return MergeResult(self._revision, consensus.clusters, consensus.cluster_of, sol.T_map_odom, sol.poses,
                            stamps, orecs, dict(sorted(consensus.weights.items())), dict(sorted(overlap_m.items())),
-                           stats, self.needed_geometry(), [c.hypothesis for c in candidates])
+                           stats, self.needed_geometry(), [c.hypothesis for c in candidates], links)
 
     def close(self) -> None:
         """Close the store (the server object is unusable afterwards)."""

@@ -95,6 +95,8 @@ class MergeResult:
     revision: increments on every update.
     stats: counters (keyframes accepted, buffered, rejected_<reason>, ...).
     needed_geometry: sub-maps the server waits for.
+    links: the segment links held (pieces of one recording across an odometry
+        restart): {"from", "to", "sigma_m", "accepted", "reason"} each.
     """
 
     revision: int
@@ -109,6 +111,7 @@ class MergeResult:
     stats: dict[str, int]
     needed_geometry: list[tuple[str, int]]
     matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)
+    links: list[dict] = field(default_factory=list)
     _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
 
     @property

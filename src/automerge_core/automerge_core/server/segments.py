@@ -10,7 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from automerge_core.link.validate import Neighbour, SegmentContext
-from automerge_core.types import Keyframe
+from automerge_core.types import Keyframe, SegmentLink
 
 __all__ = ["SegmentArrays"]
 
@@ -23,7 +23,8 @@ class SegmentArrays:
     n: contiguous keyframes; desc (n, dim) float32 unit descriptors; T (n, 4, 4)
     T_odom_keyframe; stamps (n,) [ns]; dist (n,) travelled distance [m]; yaw (n,)
     yaw hints [rad] (rows beyond n are spare capacity); buffer: index -> keyframe
-    held out of order.
+    held out of order; link: the segment it continues (the link of its first
+    contiguous keyframe that carries one), or None.
     """
 
     def __init__(self, dim: int):
@@ -35,6 +36,7 @@ class SegmentArrays:
         self.dist = np.zeros(cap)
         self.yaw = np.zeros(cap)
         self.buffer: dict[int, Keyframe] = {}
+        self.link: SegmentLink | None = None
 
     def append(self, kf: Keyframe) -> None:
         if self.n == len(self.stamps):
@@ -51,6 +53,8 @@ class SegmentArrays:
         self.dist[i] = kf.distance_m
         self.yaw[i] = kf.yaw_hint_rad
         self.n += 1
+        if kf.link is not None and self.link is None:
+            self.link = kf.link
 
     def admit(self, kf: Keyframe) -> bool:
         """Append a validated keyframe, or buffer it when it is ahead; True when buffered."""

@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from automerge_core.errors import InputError
-from automerge_core.types import Keyframe
+from automerge_core.types import Keyframe, SegmentLink
 
 __all__ = ["StoreConfig", "KeyframeStore"]
 
@@ -37,7 +37,7 @@ CREATE TABLE IF NOT EXISTS keyframes (
     seq INTEGER PRIMARY KEY AUTOINCREMENT,
     segment_id TEXT NOT NULL, idx INTEGER NOT NULL, stamp_ns INTEGER NOT NULL,
     pose BLOB NOT NULL, distance_m REAL NOT NULL, descriptor BLOB NOT NULL,
-    model TEXT NOT NULL, yaw_hint_rad REAL, UNIQUE (segment_id, idx));
+    model TEXT NOT NULL, yaw_hint_rad REAL, link TEXT, UNIQUE (segment_id, idx));
 CREATE TABLE IF NOT EXISTS geometry (
     segment_id TEXT NOT NULL, idx INTEGER NOT NULL, points BLOB NOT NULL,
     PRIMARY KEY (segment_id, idx));
@@ -79,6 +79,9 @@ class KeyframeStore:
                 self.db.execute("PRAGMA journal_mode=WAL")
             self.db.execute(f"PRAGMA synchronous={self.config.synchronous}")
             self.db.executescript(_SCHEMA)
+            columns = {row[1] for row in self.db.execute("PRAGMA table_info(keyframes)")}
+            if "link" not in columns:  # a store written before segment links
+                self.db.execute("ALTER TABLE keyframes ADD COLUMN link TEXT")
         except sqlite3.DatabaseError as exc:
             raise InputError(f"cannot open the server store {path}: {exc}") from exc
 
@@ -108,21 +111,29 @@ class KeyframeStore:
     def put_keyframe(self, kf: Keyframe) -> None:
         self.db.execute(
             "INSERT INTO keyframes (segment_id, idx, stamp_ns, pose, distance_m, descriptor, model,"
-            " yaw_hint_rad) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            " yaw_hint_rad, link) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
             (kf.segment_id, int(kf.index), int(kf.stamp_ns),
              np.asarray(kf.T_odom_keyframe, np.float64).tobytes(), float(kf.distance_m),
              np.asarray(kf.descriptor, np.float32).tobytes(), kf.model,
-             None if not np.isfinite(kf.yaw_hint_rad) else float(kf.yaw_hint_rad)))
+             None if not np.isfinite(kf.yaw_hint_rad) else float(kf.yaw_hint_rad),
+             None if kf.link is None else json.dumps(
+                 {"from_segment": kf.link.from_segment, "T_prev_odom": np.asarray(kf.link.T_prev_odom).tolist(),
+                  "sigmas": np.asarray(kf.link.sigmas).tolist()})))
 
     def keyframes(self) -> list[Keyframe]:
         """All stored keyframes in arrival order (without sub-maps)."""
         out = []
-        for seg, idx, stamp, pose, dist, desc, model, yaw in self.db.execute(
-                "SELECT segment_id, idx, stamp_ns, pose, distance_m, descriptor, model, yaw_hint_rad"
+        for seg, idx, stamp, pose, dist, desc, model, yaw, link in self.db.execute(
+                "SELECT segment_id, idx, stamp_ns, pose, distance_m, descriptor, model, yaw_hint_rad, link"
                 " FROM keyframes ORDER BY seq"):
+            lk = None
+            if link is not None:
+                d = json.loads(link)
+                lk = SegmentLink(d["from_segment"], np.asarray(d["T_prev_odom"], np.float64),
+                                 np.asarray(d["sigmas"], np.float64))
             out.append(Keyframe(seg, idx, stamp, np.frombuffer(pose, np.float64).reshape(4, 4).copy(),
                                 dist, np.frombuffer(desc, np.float32).copy(), model,
-                                float("nan") if yaw is None else yaw))
+                                float("nan") if yaw is None else yaw, link=lk))
         return out
 
     # -- geometry ---------------------------------------------------------------------------

@@ -187,7 +187,10 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
         T_odom_world = inv_T(T_world_odom)
         imu_dt = 1.0 / preset.imu.rate_hz
         imu_t = np.arange(0.0, times[-1] + model.period_s + 1e-9, imu_dt)
-        acc, gyr = simulate_imu(traj, imu_t, preset.imu, np.random.default_rng([seed, 6, i]))
+        if not preset.with_imu:  # (simulated all the same: the other channels' noise stays as it was)
+            imu_t = imu_t[:0]
+        acc, gyr = simulate_imu(traj, imu_t, preset.imu, np.random.default_rng([seed, 6, i])) if len(imu_t) \
+            else (np.zeros((0, 3)), np.zeros((0, 3)))
         imu_ns = start_ns + np.round(imu_t * 1e9).astype(np.int64)
         # Body-frame velocities for the odometry twist.
         h = 1e-3

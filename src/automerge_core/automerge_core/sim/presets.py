@@ -33,6 +33,7 @@ class SimPreset:
         centreline, drawn per segment [m].
     motion: vehicle motion.
     imu: IMU model.
+    with_imu: write the IMU topic (False: a LiDAR-only recording).
     """
 
     name: str
@@ -42,6 +43,7 @@ class SimPreset:
     lane_offset_range_m: tuple[float, float] = (0.0, 3.5)
     motion: MotionConfig = field(default_factory=MotionConfig)
     imu: ImuConfig = field(default_factory=ImuConfig)
+    with_imu: bool = True
 
     def segment_plan(self, seed: int) -> list[tuple]:
         return self.plan(seed) if callable(self.plan) else list(self.plan)  # type: ignore[arg-type]
@@ -94,6 +96,28 @@ PRESETS: dict[str, SimPreset] = {
                    aliasing_templates=2),
         [("walk", 600.0), ("isolated", 500.0), ("overlap", 0, 250.0, 100.0, 150.0, "same"),
          ("overlap", 0, 200.0, 150.0, 100.0, "reverse")],
+    ),
+    # one block of uniform corridors (every street: one flat facade per side, no clutter),
+    # driven at a steady 8 m/s without an IMU: the degenerate case of LiDAR odometry
+    "corridor": SimPreset(
+        "corridor",
+        CityConfig(grid_nx=2, grid_ny=2, block_m=400.0, block_spread=0.0, jitter_m=0.0, curve_rel=0.0,
+                   prune_fraction=0.0, degenerate_fraction=1.0),
+        [("walk", 900.0)],
+        lidar="hdl64",
+        motion=MotionConfig(speed_range_mps=(8.0, 8.0)),
+        with_imu=False,
+    ),
+    # the demo's city with a third of its streets degenerate, LiDAR only
+    "degenerate": SimPreset(
+        "degenerate",
+        CityConfig(grid_nx=8, grid_ny=7, block_m=110.0, degenerate_fraction=0.35),
+        [("walk", 700.0), ("overlap", 0, 300.0, 150.0, 250.0, "same"),
+         ("overlap", 0, 260.0, 200.0, 200.0, "reverse"), ("overlap", 1, 200.0, 250.0, 150.0, "same"),
+         ("isolated", 450.0)],
+        lidar="hdl64",
+        motion=MotionConfig(speed_range_mps=(8.0, 8.0)),
+        with_imu=False,
     ),
 }
 

@@ -48,6 +48,11 @@ class CityConfig:
     tile_m: side of a mesh tile [m].
     aliasing_templates: 0: every block different; k>0: frontages are near-copies
         of k templates (perceptual aliasing).
+    degenerate_fraction: share of the streets (drawn per street) that are degenerate
+        for LiDAR odometry: one flat, uniform facade per side (``degenerate_height_m``
+        high, from crossing to crossing) and no clutter (no trees, poles, cars):
+        nothing fixes the position along the street but its ends.
+    degenerate_height_m: height of those facades [m].
     """
 
     grid_nx: int = 6
@@ -70,6 +75,8 @@ class CityConfig:
     ground_cell_m: float = 4.0
     tile_m: float = 200.0
     aliasing_templates: int = 0
+    degenerate_fraction: float = 0.0
+    degenerate_height_m: float = 12.0
 
     def validate(self) -> None:
         if self.grid_nx < 2 or self.grid_ny < 2:
@@ -78,6 +85,8 @@ class CityConfig:
             raise ConfigError("block_m too small for the road width")
         if len(self.terrain_amplitude_m) != len(self.terrain_wavelength_m):
             raise ConfigError("terrain_amplitude_m and terrain_wavelength_m differ in length")
+        if not 0.0 <= self.degenerate_fraction <= 1.0 or self.degenerate_height_m <= 0:
+            raise ConfigError("degenerate_fraction must be in [0, 1] and degenerate_height_m > 0")
         if self.ground_cell_m <= 0 or self.tile_m <= 0:
             raise ConfigError("ground_cell_m and tile_m must be > 0")
 
@@ -136,6 +145,7 @@ class World:
     terrain: Terrain
     objects: list[Primitive]
     extent: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax
+    degenerate_edges: set[int] = field(default_factory=set)  # streets with uniform facades, no clutter
     _tile_objects: dict[tuple[int, int], list[int]] = field(default_factory=dict, repr=False)
     _road_tree: Any = field(default=None, repr=False)  # scipy cKDTree of the street centrelines
 
@@ -284,7 +294,7 @@ def _frontage(cfg: CityConfig, rng: np.random.Generator, length: float) -> list[
 
 
 def _place_objects(cfg: CityConfig, graph: StreetGraph, terrain: Terrain,
-                   rng: np.random.Generator) -> list[Primitive]:
+                   rng: np.random.Generator) -> tuple[list[Primitive], set[int]]:
     from scipy.spatial import cKDTree
 
     road_pts = np.concatenate(graph.polylines)
@@ -295,13 +305,22 @@ def _place_objects(cfg: CityConfig, graph: StreetGraph, terrain: Terrain,
         trng = np.random.default_rng(rng.integers(1 << 31))
         templates = [_frontage(cfg, trng, 400.0) for _ in range(cfg.aliasing_templates)]
     objects: list[Primitive] = []
-    for pl in graph.polylines:
+    degenerate: set[int] = set()
+    for e, pl in enumerate(graph.polylines):
         seg = np.diff(pl, axis=0)
         seglen = np.linalg.norm(seg, axis=1)
         cum = np.concatenate([[0.0], np.cumsum(seglen)])
         length = cum[-1]
+        # (the draw only where the option is on: other cities keep their bytes)
+        if cfg.degenerate_fraction > 0 and rng.random() < cfg.degenerate_fraction:
+            degenerate.add(e)
         for side in (1.0, -1.0):
-            if templates:  # near-copies: a template with a few items missing and heights perturbed
+            if e in degenerate:  # one flat facade from crossing to crossing
+                run = length - 2 * clear
+                depth = 10.0
+                items: list[tuple] = [("box", run / 2, cfg.road_half_width_m + cfg.sidewalk_m + depth / 2,
+                                       (run, depth, cfg.degenerate_height_m), "building")] if run > 0 else []
+            elif templates:  # near-copies: a template with a few items missing and heights perturbed
                 items = [(k, a, la, (*sz[:2], sz[2] * rng.uniform(0.95, 1.05), *sz[3:]), mat)
                          for k, a, la, sz, mat in templates[int(rng.integers(len(templates)))]
                          if rng.random() > 0.08]
@@ -342,7 +361,7 @@ def _place_objects(cfg: CityConfig, graph: StreetGraph, terrain: Terrain,
                     center = np.array([p[0], p[1], z - 0.3])
                     sz = np.array([lx, ly, size[2] + 0.3])
                 objects.append(Primitive(kind, center, sz, yaw, material))
-    return objects
+    return objects, degenerate
 
 
 # ----------------------------------------------------------------------------- meshes
@@ -418,11 +437,12 @@ def generate_world(config: CityConfig, seed: int) -> World:
     rng = np.random.default_rng([seed, 1])
     graph = _street_graph(config, rng)
     terrain = Terrain(config.terrain_amplitude_m, config.terrain_wavelength_m, rng)
-    objects = _place_objects(config, graph, terrain, rng)
+    objects, degenerate = _place_objects(config, graph, terrain, rng)
     margin = 130.0
     lo = graph.nodes.min(0) - margin
     hi = graph.nodes.max(0) + margin
-    world = World(config, graph, terrain, objects, (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])))
+    world = World(config, graph, terrain, objects, (float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1])),
+                  degenerate)
     world._road_tree = cKDTree(np.concatenate(graph.polylines))
     t = config.tile_m
     for i, o in enumerate(objects):
