@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from automerge_core.agent.odometry import VEHICLE_PROFILES, GravityConfig, MotionState, Odometry, OdometryConfig
+from automerge_core.agent.odometry import VEHICLE_PROFILES, MotionState, OdometryConfig
 from automerge_core.agent.pipeline import AgentConfig, AgentPipeline
 from automerge_core.config import from_dict
 from automerge_core.errors import ConfigError
