@@ -1,6 +1,6 @@
 # Parameters of the automerge_server node: every field of automerge_core.node_config.ServerNodeConfig
 # (the node's own) and of automerge_core.server.merge_server.ServerConfig (with LcdConfig,
-# RegistrationConfig, ClusteringConfig, BackendConfig, StoreConfig, AuthConfig), with their
+# RegistrationConfig, DistinctConfig, ClusteringConfig, BackendConfig, StoreConfig, AuthConfig), with their
 # defaults; meaning and units in those classes' docstrings. `automerge merge --config` reads this
 # file too; offline: automerge_core.node_config.load_node_parameters(path, "automerge_server").
 /**/automerge_server:
@@ -56,6 +56,11 @@
       pair_disagreement_per_m: 0.02
       max_correction_m: 8.0
       max_correction_rad: 0.35
+    distinct:                         # an overlap is held as ambiguous unless its alignment beats shifted ones
+      enabled: true
+      min_margin: 0.3                 # ... by this fraction of the pair's contrast
+      min_shared_fraction: 0.5        # a shifted alignment keeps at least this fraction of the matches
+      exclusion_widths: 2.0           # ... and lies this many half-widths of the chosen basin away
     clustering:
       c_w_m: 100.0
       epsilon: 0.0001

@@ -15,7 +15,9 @@ module, and only recomputes what changed:
 1. match new keyframes: the difference-matrix cells of new keyframes, per pair of
    segments (:class:`automerge_core.server.lcd.PairMatcher`), and the overlap
    hypotheses of the pairs that grew;
-2. verify hypotheses (:mod:`automerge_core.server.verify`): the registrations whose
+2. verify hypotheses (:mod:`automerge_core.server.verify`): an overlap whose alignment
+   is not clearly better than the same pair shifted along its path is held as ambiguous
+   (:mod:`automerge_core.server.distinct`: look-alike streets); the registrations whose
    geometry just arrived, heaviest first (cached, also on disk);
 3. consistency rounds (:mod:`automerge_core.server.consistency`): weights, clusters,
    pose graphs (:mod:`automerge_core.server.graph`, iSAM2, incremental while a
@@ -47,6 +49,7 @@ from automerge_core.link.validate import KeyframeLimits, Rejection, check_geomet
 from automerge_core.server.backend import BackendConfig
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.consistency import Consensus, consistency_rounds
+from automerge_core.server.distinct import DistinctConfig
 from automerge_core.server.graph import ClusterGraphs
 from automerge_core.server.lcd import LcdConfig, OverlapHypothesis, PairMatcher
 from automerge_core.server.records import ClosureRecord, MergeResult, OverlapRecord, ledger_record, overlap_records
@@ -65,7 +68,9 @@ log = logging.getLogger(__name__)
 class ServerConfig:
     """Merge server.
 
-    lcd, registration, clustering, backend, store: the stages' configs.
+    lcd, registration, distinct, clustering, backend, store: the stages' configs
+        (distinct: the test that holds overlaps whose alignment a shifted one matches
+        as well, automerge_core.server.distinct).
     auth: per-agent descriptor authentication (checked by the server node,
         automerge_core.link.auth.AuthConfig).
     allowed_agents: agent ids accepted (a segment's agent id is its id up to
@@ -130,6 +135,7 @@ class ServerConfig:
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    distinct: DistinctConfig = field(default_factory=DistinctConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     store: StoreConfig = field(default_factory=StoreConfig)
@@ -145,7 +151,7 @@ class ServerConfig:
     max_optimized_segments: int = 16
 
     def validate(self) -> None:
-        for part in (self.lcd, self.registration, self.clustering, self.backend, self.auth):
+        for part in (self.lcd, self.registration, self.distinct, self.clustering, self.backend, self.auth):
             part.validate()
         for agent in self.allowed_agents:
             try:
@@ -178,7 +184,8 @@ class MergeServer:
         self._matchers: dict[tuple[str, str], PairMatcher] = {}
         self._hypotheses: dict[tuple[str, str], list[OverlapHypothesis]] = {}
         cfg = self.config
-        self.verifier = Verifier(self.store, self._segments, cfg.registration, cfg.store.keep_geometry)
+        self.verifier = Verifier(self.store, self._segments, cfg.registration, cfg.store.keep_geometry,
+                                 cfg.distinct)
         self.graphs = ClusterGraphs(self.store, self._segments, cfg.backend, cfg.clustering,
                                     max_factors_per_overlap=cfg.max_factors_per_overlap,
                                     max_graph_overlaps_per_segment=cfg.max_graph_overlaps_per_segment,

@@ -23,7 +23,7 @@ __all__ = ["ClosureRecord", "MergeResult", "OverlapRecord", "ledger_record", "ov
 class ClosureRecord:
     """One candidate loop closure (a matched keyframe pair of an overlap hypothesis).
 
-    status: "accepted", "pending_geometry", "rejected_registration" or
+    status: "accepted", "ambiguous", "pending_geometry", "rejected_registration" or
     "contradicted"; reason: why it is not accepted ("" when it is).
     """
 
@@ -127,13 +127,16 @@ class MergeResult:
 
 def overlap_records(candidates: list[Candidate], contradicted: dict[int, str],
                     clustering: ClusteringConfig) -> list[OverlapRecord]:
-    """The verdict of every candidate: pending_geometry, rejected_registration,
+    """The verdict of every candidate: ambiguous (its alignment is not clearly better than
+    a shifted one, automerge_core.server.distinct), pending_geometry, rejected_registration,
     contradicted (``contradicted``: candidate index -> why) or accepted (with its weight)."""
     records: list[OverlapRecord] = []
     for k, c in enumerate(candidates):
         h, v = c.hypothesis, c.verification
         w = overlap_weight(h.length_m, h.feature_distance, clustering)
-        if v is None:
+        if c.ambiguous:
+            status, reason, ok = "ambiguous", c.distinct.reason if c.distinct else "", False
+        elif v is None:
             status, reason, ok = "pending_geometry", "waiting for sub-map geometry", False
         elif not v.accepted:
             status, reason, ok = "rejected_registration", v.reason, False

@@ -1,6 +1,8 @@
 """Verification of overlap hypotheses: sub-map registration, cached in the store.
 
     OverlapHypothesis  ->  rough transform (matched keyframe poses)
+                       ->  distinctiveness of its alignment (automerge_core.server.distinct):
+                           an ambiguous one (a shifted alignment fits as well) is held
                        ->  the verify pairs' sub-map ICP (automerge_core.server.registration)
                        ->  Verification (T_a_b, fitness, rmse_m, accepted, reason)
 
@@ -22,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from automerge_core.errors import InputError
+from automerge_core.server.distinct import DistinctConfig, Distinctiveness, distinctiveness
 from automerge_core.server.lcd import OverlapHypothesis
 from automerge_core.server.registration import (RegistrationConfig, RegistrationResult, icp_point_to_plane,
                                                 refine_overlap, rough_transform, verify_pairs_of)
@@ -69,17 +72,24 @@ class Verification:
 
 @dataclass(frozen=True, slots=True)
 class Candidate:
-    """An overlap hypothesis with its rough transform and its verification (None while
-    sub-map geometry is missing)."""
+    """An overlap hypothesis with its rough transform, its verification (None while sub-map
+    geometry is missing, and for an ambiguous alignment, which is not registered) and the
+    distinctiveness of its alignment (None when the test is off)."""
 
     hypothesis: OverlapHypothesis
     T_rough: np.ndarray
     verification: Verification | None
+    distinct: Distinctiveness | None = None
+
+    @property
+    def ambiguous(self) -> bool:
+        """Held: a shifted alignment of the pair fits about as well as this one."""
+        return self.distinct is not None and self.distinct.ambiguous
 
     @property
     def accepted(self) -> bool:
-        """Registered and accepted (a candidate for the clusters)."""
-        return self.verification is not None and self.verification.accepted
+        """Distinct, registered and accepted (a candidate for the clusters)."""
+        return not self.ambiguous and self.verification is not None and self.verification.accepted
 
     @property
     def T_a_b(self) -> np.ndarray:
@@ -98,8 +108,9 @@ class Verifier:
     :meth:`start` still need."""
 
     def __init__(self, store: KeyframeStore, segments: dict[str, SegmentArrays], config: RegistrationConfig,
-                 keep_geometry: bool):
+                 keep_geometry: bool, distinct: DistinctConfig | None = None):
         self.store, self.segments, self.config, self.keep_geometry = store, segments, config, keep_geometry
+        self.distinct_config = distinct or DistinctConfig()
         self.geometry: set[tuple[str, int]] = store.geometry_keys()
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
         self.needed: set[tuple[str, int]] = set()
@@ -120,11 +131,34 @@ class Verifier:
         self.store.put_geometry(key[0], key[1], points)
         self.geometry.add(key)
 
+    def distinct(self, h: OverlapHypothesis) -> Distinctiveness | None:
+        """The distinctiveness of the hypothesis's alignment (None when the test is off)."""
+        if not self.distinct_config.enabled:
+            return None
+        A, B = self.segments[h.seg_a], self.segments[h.seg_b]
+
+        def spacing_m(s: SegmentArrays) -> float:
+            return float(s.dist[s.n - 1] - s.dist[0]) / max(s.n - 1, 1)
+
+        return distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
+                               self.distinct_config, (h.seg_a, h.seg_b))
+
     def verify(self, h: OverlapHypothesis) -> Candidate:
-        """The hypothesis with its (cached) verification, or none while geometry is missing."""
+        """The hypothesis with its (cached) verification, or none while geometry is missing
+        or its alignment is ambiguous (held without registering: no geometry requested)."""
         A, B = self.segments[h.seg_a], self.segments[h.seg_b]
         rcfg = self.config
         T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, rcfg)
+        distinct = self.distinct(h)
+        if distinct is not None and distinct.ambiguous:
+            log.debug("overlap %s|%s|%s held: %s", h.seg_a, h.seg_b, h.direction, distinct.reason)
+            return Candidate(h, T_rough, None, distinct)
+        candidate = self._verify_distinct(h, T_rough)
+        return Candidate(candidate.hypothesis, candidate.T_rough, candidate.verification, distinct)
+
+    def _verify_distinct(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate:
+        A, B = self.segments[h.seg_a], self.segments[h.seg_b]
+        rcfg = self.config
         # The pairs depend on the hypothesis only (not on what was registered before), so
         # the final poses do not depend on when updates ran; pair ICPs stay cached.
         pairs = verify_pairs_of(h.idx_a, h.idx_b, rcfg.num_verify_pairs)

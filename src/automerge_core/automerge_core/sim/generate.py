@@ -23,7 +23,8 @@ from automerge_core.sim.ground_truth import GroundTruth, load_ground_truth, writ
 from automerge_core.sim.lidar import LidarModel, RayCaster, Sweep, get_lidar_model
 from automerge_core.sim.motion import VehicleTrajectory, simulate_imu, true_imu
 from automerge_core.sim.presets import SimPreset, get_preset
-from automerge_core.sim.routes import Route, measure_overlaps, overlap_route, random_walk, route_polyline
+from automerge_core.sim.routes import (Route, measure_overlaps, overlap_route, random_walk, route_polyline,
+                                       straight_route)
 from automerge_core.sim.world import World, generate_world
 
 __all__ = ["Scenario", "build_scenario", "sweeps", "cast_sweep", "generate_dataset", "START_EPOCH_NS"]
@@ -87,6 +88,9 @@ def build_scenario(preset: SimPreset | str, seed: int, max_tries: int = 40) -> S
             if ref >= i:
                 raise AutoMergeError(f"segment {i} overlaps a later segment {ref}")
             route = overlap_route(graph, routes[ref], ov, before, after, direction == "reverse", rng, lane)
+        elif kind == "straight":
+            _, x_m, y_m, heading_deg, length, trim = spec
+            route = straight_route(graph, (x_m, y_m), float(np.radians(heading_deg)), length, lane, trim)
         elif kind == "isolated":
             used = {e for r in routes for e, _ in r.steps}
             best, best_len = None, np.inf

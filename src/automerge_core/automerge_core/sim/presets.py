@@ -4,7 +4,10 @@ A plan is a list of segment specs:
   ("walk", length_m)                          a free walk on the street graph;
   ("overlap", ref, overlap_m, before_m, after_m, "same"|"reverse")
                                               drives `overlap_m` of segment `ref`;
-  ("isolated", length_m)                      a walk that overlaps no other segment.
+  ("isolated", length_m)                      a walk that overlaps no other segment;
+  ("straight", x_m, y_m, heading_deg, length_m, trim_m)
+                                              straight on from the intersection nearest
+                                              (x_m, y_m), trim_m into its first street.
 """
 
 from __future__ import annotations
@@ -68,6 +71,23 @@ def _city_plan(seed: int, n: int = 55, mean_len_m: float = 2000.0) -> list[tuple
     return plan
 
 
+def lookalike_preset(dropout: float = 0.15, jitter_m: float = 0.0, reheight: float = 0.2,
+                     lidar: str = "hdl64") -> SimPreset:
+    """A one-template city (every block side a near-copy of one template, ``dropout`` of its
+    objects dropped and ``reheight`` of its buildings re-heighted per block; a regular grid of
+    110 m blocks whose intersections move by ``jitter_m``): seg_00 and seg_01 drive parallel
+    streets three blocks apart in the same direction and share no road, the periodic street
+    that merges wrongly when nothing asks whether the alignment one block on fits as well;
+    seg_02 drives 220 m of seg_00's street and seg_03 200 m of seg_01's the other way, each
+    turning in from and off into cross streets (the true overlaps)."""
+    city = CityConfig(grid_nx=7, grid_ny=6, block_m=110.0, block_spread=0.0, jitter_m=jitter_m, curve_rel=0.0,
+                      prune_fraction=0.0, terrain_amplitude_m=(0.8, 0.1), terrain_wavelength_m=(600.0, 60.0),
+                      aliasing_templates=1, template_dropout=dropout, template_reheight=reheight)
+    plan = [("straight", -330.0, -165.0, 0.0, 400.0, 40.0), ("straight", -330.0, 165.0, 0.0, 400.0, 60.0),
+            ("overlap", 0, 220.0, 120.0, 100.0, "same"), ("overlap", 1, 220.0, 100.0, 120.0, "reverse")]
+    return SimPreset("lookalike", city, plan, lidar=lidar)
+
+
 PRESETS: dict[str, SimPreset] = {
     "tiny": SimPreset(
         "tiny",
@@ -95,6 +115,7 @@ PRESETS: dict[str, SimPreset] = {
         [("walk", 600.0), ("isolated", 500.0), ("overlap", 0, 250.0, 100.0, 150.0, "same"),
          ("overlap", 0, 200.0, 150.0, 100.0, "reverse")],
     ),
+    "lookalike": lookalike_preset(),
 }
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from automerge_core.errors import AutoMergeError
 from automerge_core.sim.world import StreetGraph
 
-__all__ = ["Route", "random_walk", "overlap_route", "route_polyline", "measure_overlaps",
+__all__ = ["Route", "random_walk", "overlap_route", "straight_route", "route_polyline", "measure_overlaps",
            "OVERLAP_LATERAL_M"]
 
 OVERLAP_LATERAL_M = 10.0
@@ -97,6 +97,33 @@ def random_walk(graph: StreetGraph, length_m: float, rng: np.random.Generator,
     rest = _walk(graph, _end_node(graph, first), e, length_m - (graph.lengths[e] - trim), set(avoid), rng)
     steps = [first] + rest
     return _trimmed(graph, steps, trim, length_m, lane_offset_m)
+
+
+def straight_route(graph: StreetGraph, start_xy: tuple[float, float], heading_rad: float, length_m: float,
+                   lane_offset_m: float, trim_start_m: float = 0.0) -> Route:
+    """A segment that drives straight on from the intersection nearest ``start_xy``: at every
+    intersection the street closest to ``heading_rad`` (within 30 deg; it stops where none
+    is), ``trim_start_m`` into the first street, about ``length_m`` long. On a regular grid
+    two such routes on parallel streets share no road (the look-alike preset's bait pair)."""
+    want = np.array([np.cos(heading_rad), np.sin(heading_rad)])
+    node = int(np.argmin(np.linalg.norm(graph.nodes - np.asarray(start_xy, float), axis=1)))
+    steps: list[tuple[int, int]] = []
+    total = -trim_start_m
+    while total < length_m:
+        best, best_cos = None, np.cos(np.radians(30.0))
+        for e, other in graph.adjacency[node]:
+            d = graph.nodes[other] - graph.nodes[node]
+            c = float(d @ want) / max(float(np.linalg.norm(d)), 1e-9)
+            if c > best_cos and all(e != s for s, _ in steps):
+                best, best_cos = (e, other), c
+        if best is None:
+            break
+        steps.append((best[0], node))
+        total += float(graph.lengths[best[0]])
+        node = best[1]
+    if not steps:
+        raise AutoMergeError(f"no street from {start_xy} towards {heading_rad:.2f} rad")
+    return _trimmed(graph, steps, trim_start_m, length_m, lane_offset_m)
 
 
 def _trimmed(graph: StreetGraph, steps: list[tuple[int, int]], trim_start: float, length_m: float,

@@ -46,8 +46,16 @@ class CityConfig:
     terrain_wavelength_m: wavelengths of the terrain's sinusoids [m].
     ground_cell_m: cell size of the terrain mesh [m].
     tile_m: side of a mesh tile [m].
-    aliasing_templates: 0: every block different; k>0: frontages are near-copies
-        of k templates (perceptual aliasing).
+    aliasing_templates: 0: every block different; k>0: every street side (one block
+        long) is a near-copy of one of k templates (perceptual aliasing); 1: one
+        template everywhere, a look-alike city whose streets repeat every block.
+    template_dropout: with templates, the fraction of a template's objects dropped
+        independently on each street side [0, 1): how far a near-copy is from a copy
+        (its buildings, walls, trees, poles and parked cars).
+    template_height_jitter: with templates, every kept object's height is scaled by
+        a factor drawn uniformly in 1 +- this [relative].
+    template_reheight: with templates, the fraction of buildings whose height is
+        drawn afresh from ``height_range_m`` on each street side [0, 1].
     """
 
     grid_nx: int = 6
@@ -70,6 +78,9 @@ class CityConfig:
     ground_cell_m: float = 4.0
     tile_m: float = 200.0
     aliasing_templates: int = 0
+    template_dropout: float = 0.08
+    template_height_jitter: float = 0.05
+    template_reheight: float = 0.0
 
     def validate(self) -> None:
         if self.grid_nx < 2 or self.grid_ny < 2:
@@ -80,6 +91,9 @@ class CityConfig:
             raise ConfigError("terrain_amplitude_m and terrain_wavelength_m differ in length")
         if self.ground_cell_m <= 0 or self.tile_m <= 0:
             raise ConfigError("ground_cell_m and tile_m must be > 0")
+        if not (0.0 <= self.template_dropout < 1.0 and 0.0 <= self.template_reheight <= 1.0
+                and 0.0 <= self.template_height_jitter < 1.0):
+            raise ConfigError("template_dropout and template_height_jitter in [0, 1), template_reheight in [0, 1]")
 
 
 class Terrain:
@@ -283,6 +297,23 @@ def _frontage(cfg: CityConfig, rng: np.random.Generator, length: float) -> list[
     return out
 
 
+def _near_copy(cfg: CityConfig, template: list[tuple], rng: np.random.Generator) -> list[tuple]:
+    """One street side's near-copy of a template: each object dropped with probability
+    ``template_dropout``, every height scaled by 1 +- ``template_height_jitter`` and a
+    fraction ``template_reheight`` of the buildings re-heighted (no extra draw when 0,
+    so that the cities of the other presets stay what they were)."""
+    jit = cfg.template_height_jitter
+    out: list[tuple] = []
+    for kind, along, lat, size, material in template:
+        if not rng.random() > cfg.template_dropout:
+            continue
+        h = size[2] * rng.uniform(1.0 - jit, 1.0 + jit)
+        if cfg.template_reheight > 0 and material == "building" and rng.random() < cfg.template_reheight:
+            h = float(rng.uniform(*cfg.height_range_m))
+        out.append((kind, along, lat, (*size[:2], h, *size[3:]), material))
+    return out
+
+
 def _place_objects(cfg: CityConfig, graph: StreetGraph, terrain: Terrain,
                    rng: np.random.Generator) -> list[Primitive]:
     from scipy.spatial import cKDTree
@@ -301,10 +332,8 @@ def _place_objects(cfg: CityConfig, graph: StreetGraph, terrain: Terrain,
         cum = np.concatenate([[0.0], np.cumsum(seglen)])
         length = cum[-1]
         for side in (1.0, -1.0):
-            if templates:  # near-copies: a template with a few items missing and heights perturbed
-                items = [(k, a, la, (*sz[:2], sz[2] * rng.uniform(0.95, 1.05), *sz[3:]), mat)
-                         for k, a, la, sz, mat in templates[int(rng.integers(len(templates)))]
-                         if rng.random() > 0.08]
+            if templates:
+                items = _near_copy(cfg, templates[int(rng.integers(len(templates)))], rng)
             else:
                 items = _frontage(cfg, rng, length - 2 * clear)
             for kind, along, lat, size, material in items:
