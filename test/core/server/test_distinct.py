@@ -56,7 +56,7 @@ def test_a_one_template_street_pair_with_no_shared_road_is_not_merged_and_held_a
     held = [o for o in r.overlaps if (o.seg_a, o.seg_b) == ("A", "B")]
     assert held and all(o.status == "ambiguous" and not o.accepted for o in held)
     assert all("ambiguous alignment" in o.reason for o in held)
-    assert r.stats["closures_accepted"] == 0
+    assert r.stats["closures_accepted"] == 0 and r.stats["overlaps_ambiguous"] == len(held)
     closure_rows = [c for c in r.closures if c.seg_b == "B"]
     assert closure_rows and all(c.status == "ambiguous" for c in closure_rows)
     assert not r.needed_geometry  # held before registration: no sub-map requested for it

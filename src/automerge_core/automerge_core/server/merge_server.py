@@ -443,6 +443,7 @@ class MergeServer:
         stats["clusters"] = len(consensus.clusters)
         stats["closures_accepted"] = sum(o.num_matches for o in orecs if o.accepted)
         stats["closures_rejected"] = sum(o.num_matches for o in orecs) - stats["closures_accepted"]
+        stats["overlaps_ambiguous"] = sum(o.status == "ambiguous" for o in orecs)  # held: look-alike streets
         stats["segments_frozen"] = self.graphs.num_frozen()  # as of the next update
         stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
         stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(candidates)  # not forgotten

@@ -111,6 +111,10 @@ class Verifier:
                  keep_geometry: bool, distinct: DistinctConfig | None = None):
         self.store, self.segments, self.config, self.keep_geometry = store, segments, config, keep_geometry
         self.distinct_config = distinct or DistinctConfig()
+        # verdicts of the current and the previous round, by what they depend on (the pair's
+        # keyframe counts and the matches): a settled pair is not tested again every update
+        self._distinct_now: dict[tuple, Distinctiveness] = {}
+        self._distinct_before: dict[tuple, Distinctiveness] = {}
         self.geometry: set[tuple[str, int]] = store.geometry_keys()
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
         self.needed: set[tuple[str, int]] = set()
@@ -118,6 +122,7 @@ class Verifier:
     def start(self) -> None:
         """A new round of verification: what is needed is noted afresh."""
         self.needed = set()
+        self._distinct_before, self._distinct_now = self._distinct_now, {}
 
     def needed_geometry(self) -> list[tuple[str, int]]:
         """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for (sorted)."""
@@ -140,8 +145,13 @@ class Verifier:
         def spacing_m(s: SegmentArrays) -> float:
             return float(s.dist[s.n - 1] - s.dist[0]) / max(s.n - 1, 1)
 
-        return distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
-                               self.distinct_config, (h.seg_a, h.seg_b))
+        key = (h.seg_a, h.seg_b, h.direction, A.n, B.n, h.idx_a.tobytes(), h.idx_b.tobytes())
+        res = self._distinct_now.get(key) or self._distinct_before.get(key)
+        if res is None:
+            res = distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
+                                  self.distinct_config, (h.seg_a, h.seg_b))
+        self._distinct_now[key] = res
+        return res
 
     def verify(self, h: OverlapHypothesis) -> Candidate:
         """The hypothesis with its (cached) verification, or none while geometry is missing
