@@ -49,12 +49,13 @@ def test_impossible_jump(kitti00, keep_chain):
     fake = Scan(stamp_ns=kitti00[3][0].stamp_ns + 100_000_000, points=jump.points)
     r = od.register(fake)
     assert r.implausible == "speed" and od.stats["implausible"] == 1
-    # a real jump in the data: the scan fits ICP's jump far better than anything near the
-    # prediction, so even a kept chain restarts, as "lost" (unlinked); without keep_chain
-    # every implausible increment restarts
-    assert r.failure == ("lost" if keep_chain else "speed") and r.new_segment and r.link is None
-    np.testing.assert_allclose(r.T_odom_sensor, np.eye(4))
-    assert od.stats["failures"] == 1
+    if keep_chain:  # the scan fits ICP's answer, not the prediction: taken as a real (if fast) motion
+        assert not r.new_segment and od.stats["failures"] == 0 and od.stats["beyond_limits"] == 1
+        assert np.linalg.norm(r.T_odom_sensor[:3, 3] - results[-1].T_odom_sensor[:3, 3]) > 2.5
+    else:  # every implausible increment restarts
+        assert r.failure == "speed" and r.new_segment and r.link is None
+        np.testing.assert_allclose(r.T_odom_sensor, np.eye(4))
+        assert od.stats["failures"] == 1
 
 
 def test_deskew_points_known_motion():

@@ -55,13 +55,16 @@ pieces. Instead (:meth:`Odometry.register`):
    correspondence distance (``retry_max_correspondence_m``), so ICP cannot slide
    far along a degenerate direction; a plausible result is taken ("retried");
 2. otherwise the data decides. The fitness (share of the scan's points with a
-   local-map point within ``fitness_radius_m``) at the prediction is compared with
+   local-map point within ``fitness_radius_m``) near the prediction is compared with
    the fitness at ICP's implausible answer. Where the prediction fits about as well
    (``keep_fitness_ratio``), the geometry does not tell the two apart (a degenerate
    stretch): the prediction is taken for this scan, flagged "predicted", and
-   KISS-ICP's local map is kept. Where the data clearly prefers the jump, or fits
-   nowhere, the scan contradicts continuous motion (a kidnapping, a corrupted
-   stream): KISS-ICP restarts and the new piece is *not* linked (failure "lost");
+   KISS-ICP's local map is kept. Where the data clearly prefers ICP's answer and
+   fits there, the motion was real, if beyond the profile (counted as
+   ``beyond_limits``; a simulated kink in a route turned at 3.6 rad/s): ICP's answer
+   is kept. Where the scan fits nowhere, it contradicts continuous motion (a
+   kidnapping, a corrupted stream): KISS-ICP restarts and the new piece is *not*
+   linked (failure "lost");
 3. after more than ``max_predicted_s`` of predictions in a row the chain is truly
    lost: KISS-ICP restarts, and the result carries an :class:`OdometryLink`, the
    motion model's relative pose between the two pieces' frames with its
@@ -791,6 +794,9 @@ class Odometry:
         if fit_keep >= c.min_fitness and fit_keep >= c.keep_fitness_ratio * fit_icp:
             self.stats["retried" if retry_ok else "predicted"] += 1
             return T_keep, "retried" if retry_ok else "predicted", ""
+        if fit_icp >= c.min_fitness:  # the data supports ICP's increment: a real motion beyond the limits
+            self.stats["beyond_limits"] = self.stats.get("beyond_limits", 0) + 1
+            return T_icp, "icp", ""
         log.warning("odometry lost at stamp %d: fitness %.2f near the prediction, %.2f at ICP's jump", stamp,
                     fit_keep, fit_icp)
         return T_icp, "icp", "lost"

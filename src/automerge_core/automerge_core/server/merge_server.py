@@ -15,7 +15,9 @@ module, and only recomputes what changed:
 1. match new keyframes: the difference-matrix cells of new keyframes, per pair of
    segments (:class:`automerge_core.server.lcd.PairMatcher`), and the overlap
    hypotheses of the pairs that grew;
-2. verify hypotheses (:mod:`automerge_core.server.verify`): the registrations whose
+2. verify hypotheses (:mod:`automerge_core.server.verify`): an overlap whose alignment
+   is not clearly better than the same pair shifted along its path is held as ambiguous
+   (:mod:`automerge_core.server.distinct`: look-alike streets); the registrations whose
    geometry just arrived, heaviest first (cached, also on disk);
 3. consistency rounds (:mod:`automerge_core.server.consistency`): weights, segment
    links (the pieces of one recording stay in one cluster, joined by a weak factor), clusters,
@@ -48,6 +50,7 @@ from automerge_core.link.validate import KeyframeLimits, Rejection, check_geomet
 from automerge_core.server.backend import BackendConfig
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.consistency import Consensus, consistency_rounds
+from automerge_core.server.distinct import DistinctConfig
 from automerge_core.server.graph import ClusterGraphs, LinkEdge
 from automerge_core.server.lcd import LcdConfig, OverlapHypothesis, PairMatcher
 from automerge_core.server.records import ClosureRecord, MergeResult, OverlapRecord, ledger_record, overlap_records
@@ -66,7 +69,9 @@ log = logging.getLogger(__name__)
 class ServerConfig:
     """Merge server.
 
-    lcd, registration, clustering, backend, store: the stages' configs.
+    lcd, registration, distinct, clustering, backend, store: the stages' configs
+        (distinct: the test that holds overlaps whose alignment a shifted one matches
+        as well, automerge_core.server.distinct).
     auth: per-agent descriptor authentication (checked by the server node,
         automerge_core.link.auth.AuthConfig).
     allowed_agents: agent ids accepted (a segment's agent id is its id up to
@@ -131,6 +136,7 @@ class ServerConfig:
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
     registration: RegistrationConfig = field(default_factory=RegistrationConfig)
+    distinct: DistinctConfig = field(default_factory=DistinctConfig)
     clustering: ClusteringConfig = field(default_factory=ClusteringConfig)
     backend: BackendConfig = field(default_factory=BackendConfig)
     store: StoreConfig = field(default_factory=StoreConfig)
@@ -146,7 +152,7 @@ class ServerConfig:
     max_optimized_segments: int = 16
 
     def validate(self) -> None:
-        for part in (self.lcd, self.registration, self.clustering, self.backend, self.auth):
+        for part in (self.lcd, self.registration, self.distinct, self.clustering, self.backend, self.auth):
             part.validate()
         for agent in self.allowed_agents:
             try:
@@ -179,7 +185,8 @@ class MergeServer:
         self._matchers: dict[tuple[str, str], PairMatcher] = {}
         self._hypotheses: dict[tuple[str, str], list[OverlapHypothesis]] = {}
         cfg = self.config
-        self.verifier = Verifier(self.store, self._segments, cfg.registration, cfg.store.keep_geometry)
+        self.verifier = Verifier(self.store, self._segments, cfg.registration, cfg.store.keep_geometry,
+                                 cfg.distinct)
         self.graphs = ClusterGraphs(self.store, self._segments, cfg.backend, cfg.clustering,
                                     max_factors_per_overlap=cfg.max_factors_per_overlap,
                                     max_graph_overlaps_per_segment=cfg.max_graph_overlaps_per_segment,
@@ -449,6 +456,7 @@ class MergeServer:
         stats["clusters"] = len(consensus.clusters)
         stats["closures_accepted"] = sum(o.num_matches for o in orecs if o.accepted)
         stats["closures_rejected"] = sum(o.num_matches for o in orecs) - stats["closures_accepted"]
+        stats["overlaps_ambiguous"] = sum(o.status == "ambiguous" for o in orecs)  # held: look-alike streets
         stats["segments_frozen"] = self.graphs.num_frozen()  # as of the next update
         stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
         stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(candidates)  # not forgotten
