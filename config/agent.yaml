@@ -50,6 +50,7 @@
       keep_fitness_ratio: 0.8
       min_fitness: 0.5
       degeneracy_ratio: 0.0         # > 0: solution remapping along degenerate directions (off)
+      max_unfit_s: 1.0
       max_predicted_s: 3.0
       link_speed_sigma_mps: 1.0
       link_max_gap_s: 10.0

@@ -62,9 +62,13 @@ pieces. Instead (:meth:`Odometry.register`):
    KISS-ICP's local map is kept. Where the data clearly prefers ICP's answer and
    fits there, the motion was real, if beyond the profile (counted as
    ``beyond_limits``; a simulated kink in a route turned at 3.6 rad/s): ICP's answer
-   is kept. Where the scan fits nowhere, it contradicts continuous motion (a
-   kidnapping, a corrupted stream): KISS-ICP restarts and the new piece is *not*
-   linked (failure "lost");
+   is kept.
+   Where it fits nowhere, registrations from the prediction turned by up to
+   +-0.6 rad (a fast turn) are tried; failing those, the scan is "unfit": its pose is
+   the prediction and it stays out of the local map. A transient (a kink taken at
+   3.6 rad/s, a burst of occlusion) ends within ``max_unfit_s``; data that stays
+   elsewhere longer contradicts continuous motion (a kidnapping, a corrupted stream):
+   KISS-ICP restarts and the new piece is *not* linked (failure "lost");
 3. after more than ``max_predicted_s`` of predictions in a row the chain is truly
    lost: KISS-ICP restarts, and the result carries an :class:`OdometryLink`, the
    motion model's relative pose between the two pieces' frames with its
@@ -191,6 +195,9 @@ class OdometryConfig:
         corridors it did not remove the drift (a speed change inside a corridor is
         unobservable without an IMU: docs/results.md), and on a street with poles and
         recesses it threw away real, if weak, constraints along the street.
+    max_unfit_s: scans that fit the local map nowhere (not near the prediction, not at
+        ICP's answer, not turned) for longer than this [s] are a jump in the data: the
+        chain restarts, unlinked. Shorter runs are bridged by the prediction.
     max_predicted_s: after this long on predictions in a row [s] the chain is lost:
         KISS-ICP restarts, linked to the previous piece by the motion model.
     link_speed_sigma_mps: std of the motion model's speed error across a link [m/s]
@@ -228,6 +235,7 @@ class OdometryConfig:
     keep_fitness_ratio: float = 0.8
     min_fitness: float = 0.5
     degeneracy_ratio: float = 0.0
+    max_unfit_s: float = 1.0
     max_predicted_s: float = 3.0
     link_speed_sigma_mps: float = 1.0
     link_max_gap_s: float = 10.0
@@ -243,7 +251,8 @@ class OdometryConfig:
         for name in ("max_speed_mps", "max_rotation_rate_radps", "max_accel_mps2"):
             if getattr(self, name) < 0.0:
                 raise ConfigError(f"odometry.{name} must be >= 0 (0: the vehicle profile's)")
-        for name in ("retry_max_correspondence_m", "fitness_radius_m", "max_predicted_s", "link_speed_sigma_mps",
+        for name in ("retry_max_correspondence_m", "fitness_radius_m", "max_unfit_s", "max_predicted_s",
+                     "link_speed_sigma_mps",
                      "link_max_gap_s"):
             if getattr(self, name) <= 0.0:
                 raise ConfigError(f"odometry.{name} must be > 0")
@@ -369,13 +378,14 @@ class OdometryResult:
     points: (N, 3) deskewed, range-filtered scan points in the sensor frame.
     new_segment: True when this scan starts a new odometry frame (first scan, or a
         restart); T_odom_sensor then is the new frame's origin.
-    failure: why the previous chain was abandoned: "lost" (the scan contradicts
-        continuous motion: unlinked) or "diverged" (predictions for too long:
+    failure: why the previous chain was abandoned: "lost" (the scans contradict
+        continuous motion for longer than max_unfit_s: unlinked) or "diverged" (predictions for too long:
         ``link`` set), or "".
     step_m: distance travelled since the previous scan (0 on a new segment).
     confidence: "icp" (registered), "retried" (registered again from the prediction
-        after an implausible increment) or "predicted" (the prediction taken:
-        low confidence).
+        after an implausible increment), "predicted" (the prediction taken: low
+        confidence) or "unfit" (the scan fits nowhere; the prediction taken, the scan
+        kept out of the local map and of the sub-maps).
     implausible: why the first registration was implausible ("speed", "rotation",
         "accel"), or "".
     link: on a "diverged" restart, the motion model's link to the previous piece.
@@ -581,6 +591,7 @@ class Odometry:
         self._chain = np.eye(4)  # corrected pose of the last scan's mid-sweep frame
         self._chain_delta = np.eye(4)  # the chain's last increment (mid-sweep frames)
         self._predicted_s = 0.0  # time on predictions in a row
+        self._unfit_s = 0.0  # time of scans in a row that fit the local map nowhere
 
     def reset(self) -> None:
         """Forget the odometry (a new odometry frame starts with the next scan)."""
@@ -659,16 +670,27 @@ class Odometry:
             T_kiss, confidence, lost = self._recover(source, guess, T_kiss, stamp, dt)
             if lost:
                 return self._restart(scan, lost, implausible)
-        if confidence != "predicted" and c.degeneracy_ratio > 0 and self._num_frames >= 2:
+        elif self._unfit_s > 0 and self._fitness(source, [T_kiss])[0] < c.min_fitness:
+            # after an unfit scan a plausible registration is not enough: it must fit again
+            confidence, T_kiss = "unfit", self._prediction(guess, stamp)
+            self.stats["unfit"] = self.stats.get("unfit", 0) + 1
+        if confidence not in ("predicted", "unfit") and c.degeneracy_ratio > 0 and self._num_frames >= 2:
             T_kiss = self._remap_degenerate(source, T_kiss, self._prediction(guess, stamp))
-        if confidence == "predicted":
+        if confidence == "unfit":
+            self._unfit_s += dt or 0.0
+            if self._unfit_s > c.max_unfit_s:  # the data stays elsewhere: a jump, not a transient
+                return self._restart(scan, "lost", implausible)
+        else:
+            self._unfit_s = 0.0
+        if confidence in ("predicted", "unfit"):
             self._predicted_s += dt or 0.0
             if self._predicted_s > c.max_predicted_s:
                 return self._restart(scan, "diverged", implausible)
         else:
             self._predicted_s = 0.0
             kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ T_kiss)
-        kiss.local_map.update(frame_down, T_kiss)
+        if confidence != "unfit":  # a scan that fits nowhere stays out of the local map
+            kiss.local_map.update(frame_down, T_kiss)
         kiss.last_delta = np.linalg.inv(kiss.last_pose) @ T_kiss
         kiss.last_pose = T_kiss
         delta = np.linalg.inv(self._kiss_prev) @ T_kiss
@@ -797,9 +819,31 @@ class Odometry:
         if fit_icp >= c.min_fitness:  # the data supports ICP's increment: a real motion beyond the limits
             self.stats["beyond_limits"] = self.stats.get("beyond_limits", 0) + 1
             return T_icp, "icp", ""
-        log.warning("odometry lost at stamp %d: fitness %.2f near the prediction, %.2f at ICP's jump", stamp,
-                    fit_keep, fit_icp)
-        return T_icp, "icp", "lost"
+        T_turn, fit_turn = self._yaw_search(source, pred)
+        if fit_turn >= c.min_fitness:  # a turn faster than the motion model's
+            self.stats["yaw_recovered"] = self.stats.get("yaw_recovered", 0) + 1
+            return T_turn, "retried", ""
+        log.warning("odometry: scan at stamp %d fits nowhere near the prediction (fitness %.2f, %.2f at ICP's "
+                    "answer, %.2f turned): predicted, kept out of the map", stamp, fit_keep, fit_icp, fit_turn)
+        self.stats["unfit"] = self.stats.get("unfit", 0) + 1
+        return pred, "unfit", ""
+
+    def _yaw_search(self, source: np.ndarray, pred: np.ndarray) -> tuple[np.ndarray, float]:
+        """The best of tight registrations from the prediction turned about the sensor's z
+        axis by +-0.15 .. +-0.6 rad (a turn of up to 6 rad/s at 10 Hz that neither the
+        constant-velocity model nor ICP's basin reaches), and its fitness."""
+        c = self.config
+        tight = max(c.retry_max_correspondence_m, 3 * self._kiss.adaptive_threshold.get_threshold())
+        starts = []
+        for yaw in (0.15, -0.15, 0.3, -0.3, 0.45, -0.45, 0.6, -0.6):
+            T0 = pred.copy()
+            T0[:3, :3] = pred[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, yaw]).as_matrix()
+            starts.append(self._kiss.registration.align_points_to_map(
+                points=source, voxel_map=self._kiss.local_map, initial_guess=T0,
+                max_correspondance_distance=tight, kernel=tight / 3.0))
+        fits = self._fitness(source, starts)
+        best = int(np.argmax(fits))
+        return starts[best], fits[best]
 
     def _restart(self, scan: Scan, failure: str, implausible: str) -> OdometryResult:
         """Restart KISS-ICP on this scan; a "diverged" chain is linked to the new one."""

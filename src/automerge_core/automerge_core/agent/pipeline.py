@@ -185,6 +185,7 @@ class AgentPipeline:
         self._break_pending = False
         self._gap_from: tuple[str, MotionState] | None = None  # a time jump's chain, linked at the next scan
         self._pending_link: SegmentLink | None = None  # for the current segment's first keyframe
+        self._unfit_step_m = 0.0  # path travelled by "unfit" scans since the last scan used
 
     # ------------------------------------------------------------------ public
     @property
@@ -376,6 +377,7 @@ class AgentPipeline:
         self.segments.append(self.segment_id)
         self.stats["segments"] += 1
         self.distance_m = 0.0
+        self._unfit_step_m = 0.0
         return builder
 
     def _link_new_segment(self, previous: str, link: OdometryLink | None, carried: SegmentLink | None) -> None:
@@ -435,9 +437,13 @@ class AgentPipeline:
         else:
             builder = self._builder
         self.T_odom_sensor = res.T_odom_sensor
+        if res.confidence == "unfit":  # its points would smear the sub-maps: the pose only
+            self._unfit_step_m += res.step_m  # (the path still goes on)
+            return out
         self.stats["scans_used"] += 1
         t1 = time.perf_counter()
-        finals = builder.add(scan.stamp_ns, res.T_odom_sensor, res.points, res.step_m)
+        step_m, self._unfit_step_m = res.step_m + self._unfit_step_m, 0.0
+        finals = builder.add(scan.stamp_ns, res.T_odom_sensor, res.points, step_m)
         self.distance_m = builder.distance_m
         self.timings_s["submap"] += time.perf_counter() - t1
         out += self._make_keyframes(builder, finals)
