@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.errors import ConfigError
+from automerge_core.geometry import inv_T
 from automerge_core.heap import release_free_heap
 from automerge_core.link.auth import AuthConfig
 from automerge_core.link.segment_ids import InvalidIdError, check_agent_id
@@ -57,7 +58,7 @@ from automerge_core.server.records import ClosureRecord, MergeResult, OverlapRec
 from automerge_core.server.registration import RegistrationConfig
 from automerge_core.server.segments import SegmentArrays
 from automerge_core.server.store import KeyframeStore, StoreConfig
-from automerge_core.server.verify import Candidate, Verifier, verify_heaviest
+from automerge_core.server.verify import Candidate, Verifier, release_key, verify_heaviest
 from automerge_core.types import Keyframe
 
 __all__ = ["ServerConfig", "MergeServer", "MergeResult", "ClosureRecord", "OverlapRecord"]
@@ -336,14 +337,43 @@ class MergeServer:
         self.store.set_meta("revision", self._revision)
         segs = self._active()
         self._match_new_keyframes(segs)
+        self.verifier.released = set()
         candidates = self._verify_hypotheses()
         consensus = self._consistency_rounds(segs, candidates)
+        released = self._released_by_loop(candidates, consensus)
+        if released:  # verify them (their sub-maps, ICP) and settle the clusters again
+            self.verifier.released = released
+            candidates = self._verify_hypotheses()
+            consensus = self._consistency_rounds(segs, candidates)
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
         self.store.replace_ledger([ledger_record(o) for o in result.overlaps], consensus.weights)
         release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
         return result
+
+    def _released_by_loop(self, candidates: list[Candidate], consensus: Consensus) -> set[tuple]:
+        """Ambiguous overlaps (automerge_core.server.distinct) that a loop confirms: both
+        segments already share a cluster through other overlaps, and that cluster's map
+        places the pair's matched keyframes where the overlap's own alignment does, within
+        a quarter of the rival alignment's shift (the rival is the alternative the hold was
+        about; the map decides between them). They are then verified like any other
+        overlap; they cannot join clusters, only strengthen one."""
+        out: set[tuple] = set()
+        sol = consensus.solution
+        for c in candidates:
+            if not c.ambiguous or c.distinct is None or not np.isfinite(c.distinct.alt_shift_m):
+                continue
+            h = c.hypothesis
+            if consensus.cluster_of[h.seg_a] != consensus.cluster_of[h.seg_b]:
+                continue
+            T_map = inv_T(sol.T_map_odom[h.seg_a]) @ sol.T_map_odom[h.seg_b]
+            pts = self._segments[h.seg_b].T[h.idx_b, :3, 3]
+            miss = np.linalg.norm(pts @ (T_map[:3, :3] - c.T_rough[:3, :3]).T + (T_map[:3, 3] - c.T_rough[:3, 3]),
+                                  axis=1)
+            if float(np.median(miss)) < 0.25 * abs(c.distinct.alt_shift_m):
+                out.add(release_key(h))
+        return out
 
     def _settled(self, seg: str) -> bool:
         """No new keyframe since the previous update."""
@@ -457,6 +487,8 @@ class MergeServer:
         stats["closures_accepted"] = sum(o.num_matches for o in orecs if o.accepted)
         stats["closures_rejected"] = sum(o.num_matches for o in orecs) - stats["closures_accepted"]
         stats["overlaps_ambiguous"] = sum(o.status == "ambiguous" for o in orecs)  # held: look-alike streets
+        stats["overlaps_released_by_loop"] = sum(
+            1 for c in candidates if c.distinct is not None and c.distinct.reason.startswith("released"))
         stats["segments_frozen"] = self.graphs.num_frozen()  # as of the next update
         stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
         stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(candidates)  # not forgotten

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -31,7 +31,12 @@ from automerge_core.server.registration import (RegistrationConfig, Registration
 from automerge_core.server.segments import SegmentArrays
 from automerge_core.server.store import KeyframeStore
 
-__all__ = ["Candidate", "Verification", "Verifier", "verify_heaviest"]
+__all__ = ["Candidate", "Verification", "Verifier", "verify_heaviest", "release_key"]
+
+
+def release_key(h: OverlapHypothesis) -> tuple:
+    """What identifies a hypothesis for a release by loop (its pair, direction and matches)."""
+    return (h.seg_a, h.seg_b, h.direction, np.asarray(h.idx_a).tobytes(), np.asarray(h.idx_b).tobytes())
 
 log = logging.getLogger(__name__)
 
@@ -111,6 +116,9 @@ class Verifier:
                  keep_geometry: bool, distinct: DistinctConfig | None = None):
         self.store, self.segments, self.config, self.keep_geometry = store, segments, config, keep_geometry
         self.distinct_config = distinct or DistinctConfig()
+        # ambiguous hypotheses (release_key) that a loop through other overlaps confirmed in
+        # this update (MergeServer sets them between its two verification passes)
+        self.released: set[tuple] = set()
         # verdicts of the current and the previous round, by what they depend on (the pair's
         # keyframe counts and the matches): a settled pair is not tested again every update
         self._distinct_now: dict[tuple, Distinctiveness] = {}
@@ -160,6 +168,10 @@ class Verifier:
         rcfg = self.config
         T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, rcfg)
         distinct = self.distinct(h)
+        if distinct is not None and distinct.ambiguous and release_key(h) in self.released:
+            distinct = replace(distinct, ambiguous=False,
+                               reason="released: its cluster's map, joined by other overlaps, places the pair "
+                                      "at this alignment, not at the rival's")
         if distinct is not None and distinct.ambiguous:
             log.debug("overlap %s|%s|%s held: %s", h.seg_a, h.seg_b, h.direction, distinct.reason)
             return Candidate(h, T_rough, None, distinct)
