@@ -1,6 +1,5 @@
 """Segment links on the server: linked pieces of one recording share a cluster, placed by
-the link's weak factor; a link is checked at the boundary, stored, and contradicted by
-overlaps that disagree with it."""
+the link's weak factor; a link is checked at the boundary and stored."""
 
 from __future__ import annotations
 
