@@ -22,7 +22,6 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from automerge_core.eval.metrics import (cluster_ate, overlap_precision_recall, wrong_merges_from_poses)
 from automerge_core.server.merge_server import MergeServer, ServerConfig
@@ -55,11 +54,7 @@ def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None
 def _evaluate(r, gt) -> dict:
     found = sorted({(o.seg_a.split("#")[0], o.seg_b.split("#")[0]) for o in r.overlaps if o.accepted})
     pr = overlap_precision_recall(found, gt.overlaps, min_length_m=50.0)
-    world = {}
-    for s in r.cluster_of:
-        st, T = gt.poses(s.split("#")[0])
-        idx = np.clip(np.searchsorted(st, r.stamps_ns[s]), 0, len(st) - 1)
-        world[s] = T[idx]
+    world = {s: gt.poses_at(s, r.stamps_ns[s]) for s in r.cluster_of}
     ate = cluster_ate(r.clusters, r.poses, world, {s: world[s][0] for s in world})  # unaligned uses poses
     return {"clusters": r.clusters, "precision": pr["precision"], "recall_50m": pr["recall"],
             "false_positives": pr["false_positives"], "missed": pr["missed"],

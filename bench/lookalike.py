@@ -22,7 +22,6 @@ import pickle
 import sys
 from pathlib import Path
 
-import numpy as np
 
 from automerge_core.eval.metrics import overlap_precision_recall, wrong_merges_from_poses
 from automerge_core.server.merge_server import MergeServer, ServerConfig
@@ -60,11 +59,7 @@ def _merge(kfs: dict, gt, enabled: bool) -> dict:
     r = srv.update()
     found = sorted({(o.seg_a, o.seg_b) for o in r.overlaps if o.accepted})
     pr = overlap_precision_recall(found, gt.overlaps, min_length_m=50.0)
-    world = {}
-    for s in r.cluster_of:
-        st, T = gt.poses(s.split("#")[0])
-        idx = np.clip(np.searchsorted(st, r.stamps_ns[s]), 0, len(st) - 1)
-        world[s] = T[idx]
+    world = {s: gt.poses_at(s, r.stamps_ns[s]) for s in r.cluster_of}
     wrong = wrong_merges_from_poses(r.clusters, r.poses, world)
     held = [f"{o.seg_a}-{o.seg_b} {o.direction} {o.length_m:.0f} m" for o in r.overlaps if o.status == "ambiguous"]
     return {"clusters": r.clusters, "precision": pr["precision"], "recall_50m": pr["recall"],

@@ -82,7 +82,7 @@ from __future__ import annotations
 import logging
 from collections import deque
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -592,6 +592,7 @@ class Odometry:
         self._chain_delta = np.eye(4)  # the chain's last increment (mid-sweep frames)
         self._predicted_s = 0.0  # time on predictions in a row
         self._unfit_s = 0.0  # time of scans in a row that fit the local map nowhere
+        self._fit_tree: tuple[int, Any] | None = None  # this scan's KD-tree of the local map
 
     def reset(self) -> None:
         """Forget the odometry (a new odometry frame starts with the next scan)."""
@@ -683,9 +684,9 @@ class Odometry:
         else:
             self._unfit_s = 0.0
         if confidence in ("predicted", "unfit"):
-            self._predicted_s += dt or 0.0
-            if self._predicted_s > c.max_predicted_s:
+            if self._predicted_s + (dt or 0.0) > c.max_predicted_s:  # (link_to adds this scan's interval)
                 return self._restart(scan, "diverged", implausible)
+            self._predicted_s += dt or 0.0
         else:
             self._predicted_s = 0.0
             kiss.adaptive_threshold.update_model_deviation(np.linalg.inv(guess) @ T_kiss)
@@ -791,12 +792,15 @@ class Odometry:
         lowest tenth count: the ground fits anywhere on a street and would hide a jump."""
         from scipy.spatial import cKDTree
 
-        cloud = np.asarray(self._kiss.local_map.point_cloud())
         if len(source):
             source = source[source[:, 2] > np.percentile(source[:, 2], 10.0) + 0.5]
-        if len(cloud) == 0 or len(source) == 0:
+        key = self._num_frames  # the local map changes once per scan (and the tree goes on a reset)
+        if self._fit_tree is None or self._fit_tree[0] != key:
+            cloud = np.asarray(self._kiss.local_map.point_cloud())
+            self._fit_tree = (key, cKDTree(cloud) if len(cloud) else None)
+        tree = self._fit_tree[1]
+        if tree is None or len(source) == 0:
             return [0.0 for _ in poses]
-        tree = cKDTree(cloud)
         r = self.config.fitness_radius_m
         return [float(np.mean(tree.query(transform_points(T, source), distance_upper_bound=r)[0] <= r))
                 for T in poses]

@@ -37,6 +37,12 @@ class GroundTruth:
             raise InputError(f"unknown segment {name!r}")
         return read_tum(self.root / "ground_truth" / f"{name}.tum")
 
+    def poses_at(self, segment_id: str, stamps_ns: np.ndarray) -> np.ndarray:
+        """T_world_lidar (N, 4, 4) at the scans nearest (at or after) ``stamps_ns`` of a
+        server segment: a piece "seg_02#1" of a split recording reads seg_02's truth."""
+        st, T = self.poses(segment_id.split("#")[0])
+        return T[np.clip(np.searchsorted(st, np.asarray(stamps_ns)), 0, len(st) - 1)]
+
     def bag_dir(self, name: str) -> Path:
         return self.root / name
 
