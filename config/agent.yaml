@@ -24,6 +24,10 @@
     outbox:                      # re-sending of unacknowledged keyframes (automerge_core.link.outbox)
       resend_after_s: 5.0
       resend_batch: 200
+    budget:                      # what this robot may send (automerge_core.link.budget): descriptors first
+      bytes_per_s: 0.0           # long-run rate [bytes/s, serialized]; 0: no budget
+      burst_bytes: 1000000       # what may go at once after a quiet spell [bytes]
+      geometry_lease_s: 12.0     # a waiting sub-map not asked for again this long [s] is dropped unsent
     auth:
       keys_file: ""              # secure profile: sign descriptors with this robot's key
     # -- the pipeline's (AgentConfig) --

@@ -10,6 +10,8 @@
     out_dir: results/server           # where /automerge/save_results writes by default
     update_period_s: 1.0              # server updates (corrections, status, acks) [s]
     geometry_request_timeout_s: 5.0   # an unanswered geometry request is sent again [s]
+    geometry_max_outstanding: 16      # sub-maps asked of one robot and not yet in; more wait, by gain (0: no limit)
+    diagnostics_period_s: 2.0         # /automerge/diagnostics: per robot bytes/s received, ... [s]; 0: never
     map_frame_prefix: automerge/map_  # a cluster's map frame: this + its anchor segment's id
     map_period_s: 10.0                # /automerge/merged_map period [s] while subscribed; 0: never
     record_mcap: ""                   # write each update's snapshot to this MCAP file (Foxglove)

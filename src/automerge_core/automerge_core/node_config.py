@@ -18,6 +18,7 @@ from typing import Any
 from automerge_core.config import from_dict, read_parameter_file, split_parameters
 from automerge_core.errors import ConfigError
 from automerge_core.link.auth import SigningConfig
+from automerge_core.link.budget import BudgetConfig
 from automerge_core.link.outbox import OutboxConfig
 from automerge_core.link.sync import SyncConfig
 from automerge_core.view.foxglove import ViewConfig
@@ -46,6 +47,8 @@ class AgentNodeConfig:
     warn_period_s: at most one warning per reason per this many seconds.
     sync: merging of the scan and IMU streams (automerge_core.link.sync).
     outbox: re-sending of unacknowledged keyframes (automerge_core.link.outbox).
+    budget: what the robot may send per second, descriptors before geometry
+        (automerge_core.link.budget); no budget by default.
     auth: signing of the descriptors (secure profile, automerge_core.link.auth).
     """
 
@@ -58,6 +61,7 @@ class AgentNodeConfig:
     warn_period_s: float = 5.0
     sync: SyncConfig = field(default_factory=SyncConfig)
     outbox: OutboxConfig = field(default_factory=OutboxConfig)
+    budget: BudgetConfig = field(default_factory=BudgetConfig)
     auth: SigningConfig = field(default_factory=SigningConfig)
 
     def validate(self) -> None:
@@ -69,6 +73,7 @@ class AgentNodeConfig:
             raise ConfigError("idle_flush_s > 0 and warn_period_s >= 0 required")
         self.sync.validate()
         self.outbox.validate()
+        self.budget.validate()
 
 
 @dataclass
@@ -82,6 +87,12 @@ class ServerNodeConfig:
         update also runs as soon as the sub-maps it asked for are in. A robot waits for its
         first correction through about one period after its keyframes arrive.
     geometry_request_timeout_s: a geometry request unanswered this long [s] is sent again.
+    geometry_max_outstanding: at most this many sub-maps asked of one robot and not yet
+        received; the rest wait, asked in the order of their expected gain as answers come
+        in, so a robot over its byte budget spends it on the verifications that merge most
+        (0: no limit).
+    diagnostics_period_s: period [s] of /automerge/diagnostics (per robot: bytes received
+        per second, keyframes held, sub-maps asked and waited for); 0: never.
     map_frame_prefix: a cluster's map frame is this plus its anchor segment's id.
     map_period_s: period [s] of /automerge/merged_map (only while subscribed); 0: never.
     record_mcap: write every update's snapshot of the merge to this MCAP file, for
@@ -93,6 +104,8 @@ class ServerNodeConfig:
     out_dir: str = "results/server"
     update_period_s: float = 1.0
     geometry_request_timeout_s: float = 5.0
+    geometry_max_outstanding: int = 16
+    diagnostics_period_s: float = 2.0
     map_frame_prefix: str = "automerge/map_"
     map_period_s: float = 10.0
     record_mcap: str = ""
@@ -101,6 +114,8 @@ class ServerNodeConfig:
     def validate(self) -> None:
         if self.update_period_s <= 0 or self.geometry_request_timeout_s <= 0 or self.map_period_s < 0:
             raise ConfigError("update_period_s > 0, geometry_request_timeout_s > 0 and map_period_s >= 0 required")
+        if self.geometry_max_outstanding < 0 or self.diagnostics_period_s < 0:
+            raise ConfigError("geometry_max_outstanding >= 0 and diagnostics_period_s >= 0 required")
         self.view.validate()
 
 

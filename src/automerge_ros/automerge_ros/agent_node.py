@@ -37,12 +37,14 @@ from nav_msgs.msg import Odometry, Path
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu, PointCloud2
 from tf2_msgs.msg import TFMessage  # ROS's, or msgs/tf2_msgs where the install has none
 
 from automerge_core.agent.pipeline import AgentConfig, AgentPipeline
 from automerge_core.errors import ConfigError, InputError
 from automerge_core.link.auth import descriptor_tag, load_keys
+from automerge_core.link.budget import DESCRIPTOR, GEOMETRY, SendBudget
 from automerge_core.link.outbox import Outbox
 from automerge_core.link.segment_ids import check_agent_id
 from automerge_core.link.sync import SensorSync
@@ -93,6 +95,8 @@ class AgentNode(Node):
         self.agent_id = check_agent_id(p.agent_id or ns.replace("/", "_") or "agent", ros_name=True)
         self.pipeline = AgentPipeline(self.config, self.agent_id)
         self.outbox = Outbox(p.outbox, self.pipeline)
+        # Everything for the server goes through the budget (at once when there is none).
+        self.budget = SendBudget(p.budget, time.monotonic())
         # A replay (reliable) is never shed: every scan of the bag, as offline.
         self.sync = SensorSync(dataclasses.replace(p.sync, shed_load=p.sync.shed_load and not p.sensors_reliable))
         self.key: bytes | None = None
@@ -142,6 +146,8 @@ class AgentNode(Node):
         self.create_subscription(MergeStatus, "/automerge/status", self._on_server_alive, qos.STATUS,
                                  callback_group=control)
         self.create_timer(1.0, self._on_timer, callback_group=control)
+        if p.budget.enabled:  # what waits for the budget goes out as the bucket refills
+            self.create_timer(0.05, self._release, callback_group=control)
         # Wakes the scan thread: the IMU thread once a waiting scan may have its samples,
         # the scan thread itself while scans are ready, the timer for wall-clock rules.
         self._wake_scans = self.create_guard_condition(self._drain, callback_group=scans)
@@ -272,11 +278,29 @@ class AgentNode(Node):
             self._publish_path()
 
     def _publish_descriptor(self, kf: Keyframe) -> None:
+        """Queue a keyframe's descriptor for the server (published when the budget allows)."""
         msg = keyframe_to_msg(kf, self.agent_id, self.odom_frame)
         if self.key is not None:
             msg.hmac = list(descriptor_tag(self.key, **descriptor_fields(msg)))
-        self.pub_desc.publish(msg)
-        self.outbox.mark_sent(kf, time.monotonic())
+        now = time.monotonic()
+        # the re-send clock starts when it is queued: a keyframe waiting for the budget is not
+        # due again (and a copy queued twice is dropped by the budget)
+        self.outbox.mark_sent(kf, now)
+        self.budget.offer(DESCRIPTOR, (kf.segment_id, kf.index), (kf, msg), len(serialize_message(msg)), now)
+        self._release()
+
+    @_exclusive
+    def _release(self, everything: bool = False) -> None:
+        """Publish what the budget lets go now (all that waits when stopping): descriptors
+        first, then geometry."""
+        now = time.monotonic()
+        for kind, item in self.budget.release(now, everything):
+            if kind == DESCRIPTOR:
+                kf, msg = item
+                self.pub_desc.publish(msg)
+                self.outbox.mark_sent(kf, now)
+            else:
+                self.pub_geom.publish(item)
 
     def _publish_odometry(self, stamp_ns: int) -> None:
         """Odometry and /tf (odom -> lidar) for every registered scan; once the server has
@@ -349,7 +373,9 @@ class AgentNode(Node):
             out.header.frame_id = self.sensor_frame
             out.agent_id, out.segment_id, out.keyframe_index = self.agent_id, msg.segment_id, int(index)
             out.points = points_to_cloud(points, self.sensor_frame, stamp_ns)
-            self.pub_geom.publish(out)
+            self.budget.offer(GEOMETRY, (msg.segment_id, int(index)), out, len(serialize_message(out)),
+                              time.monotonic())
+        self._release()
 
     @_exclusive
     def _on_ack(self, msg: DescriptorAck) -> None:
@@ -415,6 +441,15 @@ class AgentNode(Node):
             counters["scans_waiting_for_imu"] = self.sync.waiting_scans
         counters["imu_sync_timeouts"] = counters["scans_without_imu"]  # the name of earlier versions
         counters["lag_s"] = f"{self._lag_s:.2f}"  # seconds behind the sensor
+        # what went to the server [bytes/s over the last 10 s; bytes in all], and what waits for the budget
+        for kind, meter in self.budget.sent.items():
+            counters[f"sent_{kind}_bytes_per_s"] = f"{meter.rate_bps(now):.0f}"
+            counters[f"sent_{kind}_bytes"] = meter.total_b
+            counters[f"budget_waiting_{kind}"] = self.budget.waiting(kind)
+        counters["budget_bytes_per_s"] = f"{self.params.budget.bytes_per_s:.0f}"  # 0: none
+        counters["budget_waiting_bytes"] = self.budget.waiting_bytes()
+        counters["budget_oldest_wait_s"] = f"{self.budget.oldest_wait_s(now):.1f}"
+        counters["budget_max_wait_s"] = f"{self.budget.max_wait_s:.1f}"
         # 1 once the stream went idle and every pending keyframe was sent (a replay is done).
         counters["stream_flushed"] = int(self._flushed and self._last_scan_wall is not None)
         problems = [k for k, bad in (("skipped input", self.rejected),
@@ -436,7 +471,9 @@ class AgentNode(Node):
             self._drain(force=True)
             pending = self.pipeline.flush()
             self._send(pending)
-            if pending:
+            waiting = self.budget.waiting(DESCRIPTOR) + self.budget.waiting(GEOMETRY)
+            self._release(everything=True)
+            if pending or waiting:
                 self.get_logger().info(f"stopping: sent {len(pending)} unfinished keyframe(s)")
                 # reliable delivery happens in the background: give it a moment before the history goes
                 deadline = time.monotonic() + 2.0

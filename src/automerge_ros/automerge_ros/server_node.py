@@ -9,6 +9,8 @@ Publishes   /automerge/geometry_requests (only for keyframes it must verify),
             /<agent>/automerge/acks (DescriptorAck: what it holds of the agent, every update),
             /automerge/status (MergeStatus),
             /automerge/merged_map (PointCloud2: the largest cluster's verified sub-maps),
+            /automerge/diagnostics (DiagnosticArray: per robot bytes per second received,
+            keyframes held, sub-maps asked and waited for, seconds since it was heard),
             /automerge/loop_closures (std_msgs/String, JSON ledger of closures; only while
             someone subscribes: at city scale it is large).
 Service     /automerge/save_results (SaveResults): write the offline outputs.
@@ -28,6 +30,7 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rclpy.node import Node
 from rclpy.exceptions import InvalidTopicNameException
 from rclpy.publisher import Publisher
@@ -35,6 +38,7 @@ from sensor_msgs.msg import PointCloud2
 from std_msgs.msg import String
 
 from automerge_core.link.auth import load_keys, verify_tag
+from automerge_core.link.budget import RateMeter
 from automerge_core.link.segment_ids import agent_of as _agent_of
 from automerge_core.errors import InputError
 from automerge_core.eval.report import write_outputs
@@ -99,12 +103,15 @@ class ServerNode(Node):
         self.pub_requests = self.create_publisher(KeyframeGeometryRequest, "/automerge/geometry_requests", qos.GEOMETRY)
         self.pub_ledger = self.create_publisher(String, "/automerge/loop_closures", qos.STATUS)
         self.pub_map = self.create_publisher(PointCloud2, "/automerge/merged_map", qos.STATUS)
+        self.pub_diag = self.create_publisher(DiagnosticArray, "/automerge/diagnostics", 10)
         self.create_subscription(SubmapDescriptor, "/automerge/descriptors", self._on_descriptor, qos.DESCRIPTORS)
         self.create_subscription(KeyframeGeometry, "/automerge/geometry", self._on_geometry, qos.GEOMETRY)
         self.create_service(SaveResults, "/automerge/save_results", self._on_save)
         self.create_timer(p.update_period_s, self._on_timer)
         if p.map_period_s > 0:
             self.create_timer(p.map_period_s, self._publish_map)
+        if p.diagnostics_period_s > 0:
+            self.create_timer(p.diagnostics_period_s, self._publish_diagnostics)
 
         self._correction_pubs: dict[str, Publisher | None] = {}
         self._ack_pubs: dict[str, Publisher | None] = {}
@@ -112,6 +119,8 @@ class ServerNode(Node):
         self._dirty = True
         self._rejected: dict[str, int] = {}  # node-level rejections by reason
         self._bytes: dict[str, dict[str, int]] = {}  # segment -> bytes received per kind
+        self._rates: dict[str, dict[str, RateMeter]] = {}  # agent -> kind -> bytes per second received
+        self._heard: dict[str, float] = {}  # agent -> monotonic time of its last message
         # for the report's timeline (bounded: one float per keyframe, the last 10,000 updates)
         self._arrived: dict[str, dict[int, float]] = {}
         self._overlap_events: dict[str, dict] = {}
@@ -171,19 +180,44 @@ class ServerNode(Node):
             # everything asked for is here: verify now rather than at the next period (a robot
             # waits for its first correction through this round trip)
             self._on_timer()
+        elif self.params.geometry_max_outstanding:
+            self._request_geometry()  # a slot of this robot is free: ask for the next one
 
     def _count_bytes(self, segment: str, kind: str, n: int) -> None:
         per = self._bytes.setdefault(segment, {"descriptor": 0, "geometry": 0})
         per[kind] += int(n)
+        agent, now = _agent_of(segment), time.monotonic()
+        meters = self._rates.setdefault(agent, {"descriptor": RateMeter(), "geometry": RateMeter()})
+        meters[kind].add(n, now)
+        self._heard[agent] = now
 
     def _request_geometry(self) -> None:
+        """Ask the agents for the sub-maps the verifications wait for, the most valuable
+        first, at most ``geometry_max_outstanding`` per robot at a time (the others are asked
+        as answers come in; a request unanswered for ``geometry_request_timeout_s`` is asked
+        again and still counts as outstanding)."""
         now = time.monotonic()
+        cap = self.params.geometry_max_outstanding
+        needed = self.server.needed_geometry()  # the most valuable first
+        # what no verification waits for any more is not outstanding (its answer is not used)
+        keep = set(needed)
+        self._requested = {k: t for k, t in self._requested.items() if k in keep}
         wanted: dict[str, list[int]] = {}
-        for segment, index in self.server.needed_geometry():
+        outstanding: dict[str, int] = {}
+        for segment, _ in self._requested:
+            outstanding[_agent_of(segment)] = outstanding.get(_agent_of(segment), 0) + 1
+        for segment, index in needed:
             asked = self._requested.get((segment, index))
-            if asked is None or now - asked > self.request_timeout_s:  # lost request or answer: ask again
-                wanted.setdefault(segment, []).append(int(index))
-                self._requested[(segment, index)] = now
+            agent = _agent_of(segment)
+            if asked is None:
+                if cap and outstanding.get(agent, 0) >= cap:
+                    continue  # this robot is still busy with more valuable ones
+                outstanding[agent] = outstanding.get(agent, 0) + 1
+            elif now - asked <= self.request_timeout_s:
+                continue
+            # new, or a lost request or answer: ask (again)
+            wanted.setdefault(segment, []).append(int(index))
+            self._requested[(segment, index)] = now
         for segment, indices in wanted.items():
             req = KeyframeGeometryRequest()
             req.header.stamp = self.get_clock().now().to_msg()
@@ -231,6 +265,37 @@ class ServerNode(Node):
         if self._views:
             out["view_snapshots"] = summary(self._view_s)  # the Foxglove snapshots after each update
         return out
+
+    def _publish_diagnostics(self) -> None:
+        """Per robot, for an operator on any host: bytes per second received (last 10 s) and in
+        all, keyframes held, sub-maps asked and not yet in, seconds since it was last heard."""
+        now = time.monotonic()
+        agents = sorted(set(self._rates) | {_agent_of(s) for s in self.server.known_segments()})
+        asked: dict[str, int] = {}
+        for segment, _ in self._requested:
+            asked[_agent_of(segment)] = asked.get(_agent_of(segment), 0) + 1
+        held: dict[str, int] = {}
+        for segment in self.server.known_segments():
+            held[_agent_of(segment)] = held.get(_agent_of(segment), 0) + int(self.server.num_keyframes(segment))
+        diag = DiagnosticArray()
+        diag.header.stamp = self.get_clock().now().to_msg()
+        for agent in agents:
+            meters = self._rates.get(agent, {})
+            values: dict[str, object] = {"keyframes_held": held.get(agent, 0),
+                                         "geometry_outstanding": asked.get(agent, 0)}
+            for kind in ("descriptor", "geometry"):
+                meter = meters.get(kind)
+                values[f"received_{kind}_bytes_per_s"] = f"{meter.rate_bps(now):.0f}" if meter else "0"
+                values[f"received_{kind}_bytes"] = meter.total_b if meter else 0
+            heard = self._heard.get(agent)
+            values["since_heard_s"] = "none" if heard is None else f"{now - heard:.1f}"
+            status = DiagnosticStatus(name=f"automerge_server/{agent}", hardware_id=agent)
+            silent = heard is None or now - heard > 10 * self.params.update_period_s + self.request_timeout_s
+            status.level = DiagnosticStatus.WARN if silent and asked.get(agent) else DiagnosticStatus.OK
+            status.message = "asked for sub-maps, not heard" if status.level else "ok"
+            status.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())]
+            diag.status.append(status)
+        self.pub_diag.publish(diag)
 
     def _publish_acks(self) -> None:
         by_agent: dict[str, list[str]] = {}

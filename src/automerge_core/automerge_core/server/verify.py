@@ -106,6 +106,10 @@ def _overlap_key(h: OverlapHypothesis, pairs: list[tuple[int, int]]) -> str:
     return f"{h.seg_a}|{h.seg_b}|{h.direction}|" + ",".join(f"{i}:{j}" for i, j in pairs)
 
 
+# How much more a sub-map of a never-accepted pair is worth than one of a growing overlap.
+NEW_OVERLAP_GAIN = 4.0
+
+
 class Verifier:
     """Verifies hypotheses from the server's keyframes and the sub-maps in its store, and
     keeps account of that geometry: which sub-maps are stored, which the agents no longer
@@ -125,16 +129,30 @@ class Verifier:
         self._distinct_before: dict[tuple, Distinctiveness] = {}
         self.geometry: set[tuple[str, int]] = store.geometry_keys()
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
-        self.needed: set[tuple[str, int]] = set()
+        # sub-maps the verifications of this round wait for -> the expected gain of fetching it
+        self.needed: dict[tuple[str, int], float] = {}
 
     def start(self) -> None:
         """A new round of verification: what is needed is noted afresh."""
-        self.needed = set()
+        self.needed = {}
         self._distinct_before, self._distinct_now = self._distinct_now, {}
 
     def needed_geometry(self) -> list[tuple[str, int]]:
-        """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for (sorted)."""
-        return sorted(self.needed - self.geometry - self.unavailable)
+        """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for, the most
+        valuable first (:meth:`_note_needed`; ties by key). A robot on a thin link answers
+        in this order (automerge_core.link.budget), so its bytes go where they merge most."""
+        keys = set(self.needed) - self.geometry - self.unavailable
+        return sorted(keys, key=lambda k: (-self.needed[k], k))
+
+    def _note_needed(self, h: OverlapHypothesis, missing: list[tuple[str, int]]) -> None:
+        """Note the sub-maps ``h`` waits for, with the expected gain of each: the overlap's
+        matches per missing sub-map (what its verification brings per byte), four times as
+        much for a pair never accepted before, whose verification may join two maps (the
+        growth of an accepted overlap only refines a map the robots already have)."""
+        grows = self.store.get_registration(_accepted_key(h)) is not None
+        gain = len(h.idx_a) * (1.0 if grows else NEW_OVERLAP_GAIN) / len(missing)
+        for key in missing:
+            self.needed[key] = max(self.needed.get(key, 0.0), gain)
 
     def mark_unavailable(self, key: tuple[str, int]) -> None:
         self.unavailable.add(key)
@@ -191,7 +209,7 @@ class Verifier:
         wanted = [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
         missing = [k for k in wanted if k not in self.geometry and k not in self.unavailable]
         if missing:
-            self.needed.update(missing)
+            self._note_needed(h, missing)
             return self._interim(h) or Candidate(h, T_rough, None)
         usable = [(i, j) for i, j in pairs
                   if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
