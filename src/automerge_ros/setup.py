@@ -19,6 +19,7 @@ setup(
             "automerge_descriptor_echo = automerge_ros.echo_node:main",
             "automerge_recorder = automerge_ros.recorder_node:main",
             "automerge_fault_relay = automerge_ros.fault_relay_node:main",
+            "automerge_fleet_status = automerge_ros.fleet_status_node:main",
         ]
     },
 )

@@ -7,7 +7,8 @@ README "Deployment on several machines").
 Its results must equal `automerge merge` on the same bags on one host (the accepted
 overlaps, the clusters, every keyframe), which test_live_equals_offline shows a one-host
 live run gives. On one host Fast DDS uses shared memory; here every byte crosses veth
-interfaces as UDP, which the server host's interface counters show.
+interfaces as UDP, which the server host's interface counters show. An operator on a
+host of its own reads every robot's link from the diagnostics (automerge_fleet_status).
 """
 
 from __future__ import annotations
@@ -66,10 +67,13 @@ def test_tiny_demo_across_network_namespaces_equals_one_host(discovery, tiny_dat
     out.mkdir()
     scenario = build_scenario(tiny_dataset, segments, out, repo_root / "config", rate=1.0, stagger_s=4.0,
                               order_seed=5, timeout_s=400.0)
-    hosts = {"server": "server", "recorder": "server", "link": "server", "discovery": "server"}
+    scenario.processes.append(ProcessSpec(name="operator", command="automerge_fleet_status", role="service",
+                                          params={"json": True, "period_s": 1.0}))
+    hosts = {"server": "server", "recorder": "server", "link": "server", "discovery": "server",
+             "operator": "operator"}
     for k, seg in enumerate(segments):  # a robot's computer runs its agent and its sensors (the player)
         hosts[seg] = hosts[f"{seg}_player"] = f"r{k}"
-    with netns.Fleet(["server", *[f"r{k}" for k in range(len(segments))]],
+    with netns.Fleet(["server", "operator", *[f"r{k}" for k in range(len(segments))]],
                      multicast=discovery == "multicast") as fleet:
         scenario.env.update({
             "FASTRTPS_DEFAULT_PROFILES_FILE": str(repo_root / "config" / "fastdds_udp.xml"),
@@ -108,3 +112,13 @@ def test_tiny_demo_across_network_namespaces_equals_one_host(discovery, tiny_dat
     # the data crossed the switch: at least every descriptor's float32 values reached the server host
     n_keyframes = sum(live["keyframes"].values())
     assert rx_server > n_keyframes * 4 * 64, (rx_server, n_keyframes)
+    # the operator's host saw every robot's link: what it sent, what the server received
+    tables = [json.loads(line) for line in (out / "logs" / "operator.log").read_text().splitlines()
+              if line.startswith('{"robots"')]
+    assert tables, "the operator's host printed no table"
+    last = {r["robot"]: r for r in tables[-1]["robots"]}
+    assert set(last) == set(segments), last
+    for seg in segments:
+        r = last[seg]
+        assert r["keyframes_sent"] == r["keyframes_held"] == live["keyframes"][seg], r
+        assert r["sent_bytes"] > 0 and r["received_bytes"] > 0 and r["since_ack_s"] is not None, r

@@ -23,8 +23,8 @@ from automerge_core.link.outbox import OutboxConfig
 from automerge_core.link.sync import SyncConfig
 from automerge_core.view.foxglove import ViewConfig
 
-__all__ = ["AgentNodeConfig", "ServerNodeConfig", "PlayerNodeConfig", "RecorderNodeConfig", "NODES",
-           "load_node_parameters"]
+__all__ = ["AgentNodeConfig", "ServerNodeConfig", "PlayerNodeConfig", "RecorderNodeConfig", "FleetStatusNodeConfig",
+           "NODES", "load_node_parameters"]
 
 
 @dataclass
@@ -167,6 +167,24 @@ class RecorderNodeConfig:
     def validate(self) -> None:
         if self.expect_segments < 0 or self.settle_s < 0 or self.timeout_s <= 0:
             raise ConfigError("expect_segments >= 0, settle_s >= 0 and timeout_s > 0 required")
+
+
+@dataclass
+class FleetStatusNodeConfig:
+    """Parameters of ``automerge_fleet_status`` (the operator's view of the fleet's links).
+
+    period_s: print a table every this many seconds [s].
+    count: stop after this many tables (0: run until stopped).
+    json: print one JSON line per table instead (for scripts and tests).
+    """
+
+    period_s: float = 2.0
+    count: int = 0
+    json: bool = False
+
+    def validate(self) -> None:
+        if self.period_s <= 0 or self.count < 0:
+            raise ConfigError("period_s > 0 and count >= 0 required")
 
 
 # node name -> (core config class path, node config class); the core classes load lazily

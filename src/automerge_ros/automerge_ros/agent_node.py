@@ -472,7 +472,7 @@ class AgentNode(Node):
             pending = self.pipeline.flush()
             self._send(pending)
             waiting = self.budget.waiting(DESCRIPTOR) + self.budget.waiting(GEOMETRY)
-            self._release(everything=True)
+            self._release(True)  # everything that waits
             if pending or waiting:
                 self.get_logger().info(f"stopping: sent {len(pending)} unfinished keyframe(s)")
                 # reliable delivery happens in the background: give it a moment before the history goes
