@@ -290,9 +290,10 @@ class ServerNode(Node):
             heard = self._heard.get(agent)
             values["since_heard_s"] = "none" if heard is None else f"{now - heard:.1f}"
             status = DiagnosticStatus(name=f"automerge_server/{agent}", hardware_id=agent)
-            silent = heard is None or now - heard > 10 * self.params.update_period_s + self.request_timeout_s
-            status.level = DiagnosticStatus.WARN if silent and asked.get(agent) else DiagnosticStatus.OK
-            status.message = "asked for sub-maps, not heard" if status.level else "ok"
+            # asked for sub-maps and silent for two request timeouts: its link (or the robot) is down
+            waiting = bool(asked.get(agent)) and (heard is None or now - heard > 2 * self.request_timeout_s)
+            status.level = DiagnosticStatus.WARN if waiting else DiagnosticStatus.OK
+            status.message = "asked for sub-maps, not heard" if waiting else "ok"
             status.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())]
             diag.status.append(status)
         self.pub_diag.publish(diag)
