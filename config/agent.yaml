@@ -26,6 +26,11 @@
       resend_batch: 200
     auth:
       keys_file: ""              # secure profile: sign descriptors with this robot's key
+    wire:                        # what goes on the wire (automerge_core.link.wire); the server reads every encoding
+      descriptor_encoding: int8      # int8 (1 B per entry + 8), float16 (2 B), float32 (4 B: the old format)
+      geometry_encoding: int16_zstd  # int16_zstd (about 3 B per point) or pointcloud2 (12 B: the old format)
+      geometry_resolution_m: 0.01    # quantization step of the geometry [m]
+      zstd_level: 3
     # -- the pipeline's (AgentConfig) --
     odometry:
       max_range_m: 100.0

@@ -19,7 +19,7 @@ from tf2_msgs.msg import TFMessage  # noqa: E402
 from automerge_core.geometry import make_T, rot_z, xyz_quat_to_T  # noqa: E402
 from automerge_msgs.msg import AgentCorrection, SubmapDescriptor  # noqa: E402
 from automerge_ros import qos  # noqa: E402
-from automerge_ros.conversions import T_to_pose, pose_to_T, stamp_to_ns  # noqa: E402
+from automerge_ros.conversions import T_to_pose, msg_to_keyframe, pose_to_T, stamp_to_ns  # noqa: E402
 from ros.procs import spawn, stop_process, tail  # noqa: E402
 
 
@@ -89,7 +89,9 @@ def test_player_agent_descriptors_and_global_pose(tiny_dataset, ros_domain, repo
     spacing = np.diff([m.distance_m for m in mine])
     assert abs(spacing.mean() - 5.0) <= 0.5, spacing  # the 5 m +- 10%
     assert np.all((spacing > 2.5) & (spacing < 7.5)), spacing
-    assert all(m.dim == len(m.descriptor) > 0 and m.model for m in mine)
+    # the compact wire format by default (config/agent.yaml wire.*): int8 codes, decoded to unit float32
+    assert all(m.descriptor_encoding == 2 and len(m.descriptor) == 0 and m.model for m in mine)
+    assert all(m.dim == len(msg_to_keyframe(m).descriptor) > 0 for m in mine)
 
     assert global_poses, f"no global_pose after the correction\n{tail(tmp_path / 'agent.log')}"
     # one global pose per scan registered after the correction (but those already in flight)

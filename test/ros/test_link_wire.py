@@ -39,3 +39,72 @@ def test_unlinked_keyframe_signs_as_before_links():
     fields = descriptor_fields(msg)
     assert "link_from_segment" not in fields  # the v1 encoding: old agents' tags still verify
     assert descriptor_tag(KEY, **fields) == descriptor_tag(KEY, **fields, link_from_segment="")
+
+
+# -- the compact wire format (automerge_core.link.wire) ---------------------------------------
+
+
+def _unit_kf(dim: int = 325, seed: int = 0) -> Keyframe:
+    v = np.abs(np.random.default_rng(seed).normal(size=dim)).astype(np.float32)
+    return Keyframe("robot1", 4, 10**9, make_T(rot_z(0.2), [3.0, -1.0, 0.2]), 20.0, v / np.linalg.norm(v),
+                    "bev_spectrum", 0.1)
+
+
+@pytest.mark.parametrize("encoding,tol", [("float32", 0.0), ("float16", 2e-4), ("int8", 2e-3)])
+def test_compact_descriptor_decodes_to_the_same_keyframe(encoding, tol):
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from automerge_msgs.msg import SubmapDescriptor
+
+    kf = _unit_kf()
+    msg = keyframe_to_msg(kf, "robot1", "robot1/odom", encoding)
+    wire = deserialize_message(serialize_message(msg), SubmapDescriptor)  # what crosses the network
+    back = msg_to_keyframe(wire)
+    assert (back.segment_id, back.index, back.stamp_ns, back.model) == (kf.segment_id, kf.index, kf.stamp_ns, kf.model)
+    np.testing.assert_allclose(back.T_odom_keyframe, kf.T_odom_keyframe, atol=1e-12)
+    assert back.descriptor.dtype == np.float32 and np.max(np.abs(back.descriptor - kf.descriptor)) <= tol
+    assert wire.descriptor_encoding == {"float32": 0, "float16": 1, "int8": 2}[encoding]
+    assert (len(wire.descriptor) == 325) == (encoding == "float32")  # the old format: float32 descriptor[]
+    # the HMAC covers the payload as sent; the float32 message signs as before encodings existed
+    fields = descriptor_fields(wire)
+    assert ("descriptor_payload" in fields) == (encoding != "float32")
+    tag = descriptor_tag(KEY, **fields)
+    assert verify_tag(KEY, tag, **descriptor_fields(wire))
+    if encoding == "float32":
+        assert tag == descriptor_tag(KEY, **fields, descriptor_encoding=0, descriptor_payload=b"")  # v1
+    else:
+        payload = bytearray(wire.descriptor_payload)
+        payload[9] ^= 1
+        wire.descriptor_payload = bytes(payload)
+        assert not verify_tag(KEY, tag, **descriptor_fields(wire))
+
+
+def test_compact_geometry_decodes_to_the_same_points_and_malformed_is_rejected():
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from automerge_core.link.validate import Rejection
+    from automerge_core.link.wire import WireConfig
+    from automerge_msgs.msg import KeyframeGeometry
+    from automerge_ros.conversions import geometry_to_msg, msg_to_geometry, serialized_size
+
+    rng = np.random.default_rng(3)
+    pts = np.c_[rng.uniform(-50, 50, (8000, 2)), rng.uniform(-2, 12, 8000)].astype(np.float32)
+    pts = pts[np.lexsort(np.floor(pts).T[::-1])]  # voxel-key order, as the agent sends its sub-maps
+    old = geometry_to_msg(pts, "robot1", "robot1", 4, 10**9, "robot1/lidar")  # the old format
+    new = geometry_to_msg(pts, "robot1", "robot1", 4, 10**9, "robot1/lidar", WireConfig())
+    assert old.encoding == 0 and len(old.payload) == 0 and old.points.width == 8000
+    assert new.encoding == 1 and new.points.width == 0 and len(new.points.data) == 0
+    assert serialized_size(new) < 0.4 * serialized_size(old)
+    for msg, tol in ((old, 0.0), (new, 0.005 + 1e-5)):
+        back = msg_to_geometry(deserialize_message(serialize_message(msg), KeyframeGeometry))
+        assert back.shape == pts.shape and np.max(np.abs(back - pts)) <= tol
+    broken = deserialize_message(serialize_message(new), KeyframeGeometry)
+    broken.payload = bytes(broken.payload)[:-7]
+    with pytest.raises(Rejection, match="bad_geometry_payload"):
+        msg_to_geometry(broken)
+    broken.encoding = 5
+    with pytest.raises(Rejection, match="bad_encoding"):
+        msg_to_geometry(broken)
+    wide = np.array([[-400.0, 0.0, 0.0], [400.0, 1.0, 0.0]], np.float32)  # beyond int16 at 1 cm
+    fallback = geometry_to_msg(wide, "robot1", "robot1", 4, 10**9, "robot1/lidar", WireConfig())
+    assert fallback.encoding == 0 and np.array_equal(msg_to_geometry(fallback), wide)

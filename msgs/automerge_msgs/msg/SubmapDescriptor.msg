@@ -30,7 +30,8 @@ float64 distance_m
 string model
 uint32 dim
 
-# The descriptor itself: dim float32 values, unit L2 norm.
+# The descriptor itself: dim float32 values, unit L2 norm, when descriptor_encoding is
+# DESCRIPTOR_FLOAT32; empty for the other encodings (the values are in descriptor_payload).
 float32[] descriptor
 
 # Yaw of the sub-map's principal direction in the keyframe frame [rad], or NaN
@@ -51,6 +52,27 @@ string link_from_segment
 # Unused when link_from_segment is empty.
 geometry_msgs/PoseWithCovariance link_t_prev_odom
 
+# Wire format of the descriptor (automerge_core.link.wire): how a server tells the
+# formats apart. 0 is the format from before encodings existed, so a message that never
+# sets this field is read as it always was.
+#   DESCRIPTOR_FLOAT32 (0): descriptor[] holds the dim float32 values; descriptor_payload
+#     is empty (4 bytes per entry).
+#   DESCRIPTOR_FLOAT16 (1): descriptor[] is empty; descriptor_payload holds dim
+#     little-endian IEEE 754 half floats (2 * dim bytes).
+#   DESCRIPTOR_INT8 (2): descriptor[] is empty; descriptor_payload holds a little-endian
+#     float32 offset, a float32 scale and dim int8 codes (8 + dim bytes); entry i is
+#     offset + scale * code[i], the codes -127..127 spanning the vector's min..max.
+# The server compares the decoded float32 values divided by their norm; a quantized
+# vector must be unit within the quantization's own bound, anything else is rejected.
+uint8 DESCRIPTOR_FLOAT32=0
+uint8 DESCRIPTOR_FLOAT16=1
+uint8 DESCRIPTOR_INT8=2
+uint8 descriptor_encoding
+uint8[] descriptor_payload
+
 # Optional HMAC-SHA256 over the canonical encoding of the fields above, keyed by
 # the agent's key from the server configuration; empty when authentication is off.
+# descriptor_encoding and descriptor_payload are covered when the encoding is not
+# DESCRIPTOR_FLOAT32; a float32 descriptor signs exactly as before encodings existed
+# (automerge_core.link.auth).
 uint8[] hmac

@@ -20,6 +20,7 @@ from automerge_core.errors import ConfigError
 from automerge_core.link.auth import SigningConfig
 from automerge_core.link.outbox import OutboxConfig
 from automerge_core.link.sync import SyncConfig
+from automerge_core.link.wire import WireConfig
 from automerge_core.view.foxglove import ViewConfig
 
 __all__ = ["AgentNodeConfig", "ServerNodeConfig", "PlayerNodeConfig", "RecorderNodeConfig", "NODES",
@@ -47,6 +48,8 @@ class AgentNodeConfig:
     sync: merging of the scan and IMU streams (automerge_core.link.sync).
     outbox: re-sending of unacknowledged keyframes (automerge_core.link.outbox).
     auth: signing of the descriptors (secure profile, automerge_core.link.auth).
+    wire: the encoding of descriptors and geometry on the wire (automerge_core.link.wire;
+        compact by default, the server reads every encoding).
     """
 
     agent_id: str = ""
@@ -59,6 +62,7 @@ class AgentNodeConfig:
     sync: SyncConfig = field(default_factory=SyncConfig)
     outbox: OutboxConfig = field(default_factory=OutboxConfig)
     auth: SigningConfig = field(default_factory=SigningConfig)
+    wire: WireConfig = field(default_factory=WireConfig)
 
     def validate(self) -> None:
         if self.points_queue_depth < 1 or self.imu_queue_depth < 1:
@@ -69,6 +73,7 @@ class AgentNodeConfig:
             raise ConfigError("idle_flush_s > 0 and warn_period_s >= 0 required")
         self.sync.validate()
         self.outbox.validate()
+        self.wire.validate()
 
 
 @dataclass

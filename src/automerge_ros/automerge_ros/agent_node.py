@@ -16,7 +16,8 @@ Publishes   <ns>/odom (nav_msgs/Odometry), /automerge/descriptors (SubmapDescrip
 The node is an adapter: scans and IMU samples go through
 automerge_core.link.sync.SensorSync (the stamp order `automerge merge` uses, so
 the keyframes equal the offline ones), then automerge_core.agent.AgentPipeline;
-what is sent, acknowledged and re-sent is automerge_core.link.outbox.Outbox.
+what is sent, acknowledged and re-sent is automerge_core.link.outbox.Outbox; descriptors
+and geometry go out in the wire encoding of ``wire.*`` (automerge_core.link.wire).
 Parameters: automerge_core.node_config.AgentNodeConfig (this node's own) and
 automerge_core.agent.AgentConfig (the pipeline's), both in config/agent.yaml.
 """
@@ -46,6 +47,7 @@ from automerge_core.link.auth import descriptor_tag, load_keys
 from automerge_core.link.outbox import Outbox
 from automerge_core.link.segment_ids import check_agent_id
 from automerge_core.link.sync import SensorSync
+from automerge_core.link.wire import GEOMETRY_ENCODINGS
 from automerge_core.node_config import AgentNodeConfig
 from automerge_core.types import Keyframe, Scan
 from automerge_msgs.msg import (
@@ -62,10 +64,10 @@ from automerge_ros.conversions import (
     T_to_transform,
     cloud_to_scan,
     descriptor_fields,
+    geometry_to_msg,
     imu_to_sample,
     keyframe_to_msg,
     ns_to_stamp,
-    points_to_cloud,
     pose_to_T,
 )
 from automerge_ros.params import declare_config, reject_unknown_parameters
@@ -148,6 +150,7 @@ class AgentNode(Node):
 
         self.corrections: dict[str, tuple[int, str, np.ndarray]] = {}  # segment -> (revision, map frame, T)
         self.rejected: dict[str, int] = {}
+        self.geometry_as_pointcloud2 = 0  # requested sub-maps the compact encoding could not hold
         self._last_warn: dict[str, float] = {}
         self._last_scan_wall: float | None = None
         self._lag_s = 0.0
@@ -272,7 +275,7 @@ class AgentNode(Node):
             self._publish_path()
 
     def _publish_descriptor(self, kf: Keyframe) -> None:
-        msg = keyframe_to_msg(kf, self.agent_id, self.odom_frame)
+        msg = keyframe_to_msg(kf, self.agent_id, self.odom_frame, self.params.wire.descriptor_encoding)
         if self.key is not None:
             msg.hmac = list(descriptor_tag(self.key, **descriptor_fields(msg)))
         self.pub_desc.publish(msg)
@@ -344,11 +347,13 @@ class AgentNode(Node):
                 continue
             kf = self.outbox.find(msg.segment_id, int(index))
             stamp_ns = kf.stamp_ns if kf else 0
-            out = KeyframeGeometry()
-            out.header.stamp = ns_to_stamp(stamp_ns)
-            out.header.frame_id = self.sensor_frame
-            out.agent_id, out.segment_id, out.keyframe_index = self.agent_id, msg.segment_id, int(index)
-            out.points = points_to_cloud(points, self.sensor_frame, stamp_ns)
+            out = geometry_to_msg(points, self.agent_id, msg.segment_id, int(index), stamp_ns, self.sensor_frame,
+                                  self.params.wire)
+            if out.encoding != GEOMETRY_ENCODINGS[self.params.wire.geometry_encoding]:  # too wide for int16
+                self.geometry_as_pointcloud2 += 1
+                self._warn("geometry_as_pointcloud2", f"sub-map {msg.segment_id}:{index} does not fit "
+                           f"{self.params.wire.geometry_encoding} at {self.params.wire.geometry_resolution_m} m: "
+                           f"sent as PointCloud2 ({self.geometry_as_pointcloud2} so far)")
             self.pub_geom.publish(out)
 
     @_exclusive
@@ -406,6 +411,7 @@ class AgentNode(Node):
         counters: dict[str, object] = dict(self.pipeline.stats)
         counters.update({f"node_{k}": v for k, v in self.rejected.items()})
         counters["keyframes_sent"] = self.outbox.sent()
+        counters["geometry_sent_as_pointcloud2"] = self.geometry_as_pointcloud2
         counters["keyframes_unacked"] = self.outbox.unacked()
         counters.update({f"link_{k}": v for k, v in self.outbox.counters.items()})
         since_ack = self.outbox.since_ack_s(now)

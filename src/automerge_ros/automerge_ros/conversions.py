@@ -1,8 +1,9 @@
 """All message <-> numpy conversions of the nodes, in one place.
 
 PointCloud2 decoding itself lives in automerge_core.io.pointcloud (duck-typed,
-shared with the offline bag reader); this module only builds and takes apart
-ROS message objects.
+shared with the offline bag reader), and the compact wire format of descriptors and
+geometry in automerge_core.link.wire; this module only builds and takes apart ROS
+message objects.
 """
 
 from __future__ import annotations
@@ -17,8 +18,20 @@ from sensor_msgs.msg import Imu, PointCloud2, PointField
 from automerge_core.geometry import T_to_xyz_quat, xyz_quat_to_T
 from automerge_core.io.pointcloud import decode_pointcloud2, encode_pointcloud2
 from automerge_core.link import segment_ids
+from automerge_core.link.validate import KeyframeLimits
+from automerge_core.link.wire import (
+    DESCRIPTOR_FLOAT32,
+    GEOMETRY_POINTCLOUD2,
+    WireConfig,
+    decode_descriptor,
+    encode_descriptor,
+    pack_geometry,
+    unpack_geometry,
+)
 from automerge_core.types import ImuSample, Keyframe, Scan, SegmentLink
-from automerge_msgs.msg import SubmapDescriptor
+from automerge_msgs.msg import KeyframeGeometry, SubmapDescriptor
+
+_LIMITS = KeyframeLimits()  # the server's defaults
 
 __all__ = [
     "stamp_to_ns",
@@ -33,6 +46,9 @@ __all__ = [
     "descriptor_fields",
     "check_agent_id",
     "msg_to_keyframe",
+    "geometry_to_msg",
+    "msg_to_geometry",
+    "serialized_size",
 ]
 
 def stamp_to_ns(stamp: Time) -> int:
@@ -112,7 +128,10 @@ def imu_to_sample(msg: Imu) -> ImuSample:
     )
 
 
-def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str) -> SubmapDescriptor:
+def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str,
+                    descriptor_encoding: str = "float32") -> SubmapDescriptor:
+    """Keyframe -> SubmapDescriptor with its descriptor in ``descriptor_encoding``
+    (automerge_core.link.wire: "float32", the format before encodings, "float16", "int8")."""
     msg = SubmapDescriptor()
     msg.header.stamp = ns_to_stamp(kf.stamp_ns)
     msg.header.frame_id = odom_frame
@@ -123,7 +142,8 @@ def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str) -> SubmapDescr
     msg.distance_m = float(kf.distance_m)
     msg.model = kf.model
     msg.dim = int(kf.descriptor.shape[0])
-    msg.descriptor = np.asarray(kf.descriptor, dtype=np.float32)
+    code, values, payload = encode_descriptor(kf.descriptor, descriptor_encoding)
+    msg.descriptor_encoding, msg.descriptor, msg.descriptor_payload = code, values, payload
     msg.yaw_hint_rad = float(kf.yaw_hint_rad)
     if kf.link is not None:
         msg.link_from_segment = kf.link.from_segment
@@ -156,7 +176,15 @@ def descriptor_fields(msg: SubmapDescriptor) -> dict:
             "stamp_ns": stamp_to_ns(msg.header.stamp), "pose": (p.x, p.y, p.z, q.x, q.y, q.z, q.w),
             "distance_m": msg.distance_m, "model": msg.model,
             "descriptor": np.asarray(msg.descriptor, dtype=np.float32), "yaw_hint_rad": msg.yaw_hint_rad,
-            **_link_fields(msg)}
+            **_link_fields(msg), **_wire_fields(msg)}
+
+
+def _wire_fields(msg: SubmapDescriptor) -> dict:
+    """The descriptor's encoding and payload, for a compact descriptor only: a float32 one
+    signs as before encodings existed."""
+    if msg.descriptor_encoding == DESCRIPTOR_FLOAT32 and not len(msg.descriptor_payload):
+        return {}
+    return {"descriptor_encoding": int(msg.descriptor_encoding), "descriptor_payload": bytes(msg.descriptor_payload)}
 
 
 def _link_fields(msg: SubmapDescriptor) -> dict:
@@ -174,11 +202,13 @@ def check_agent_id(agent_id: str) -> str:
     return segment_ids.check_agent_id(agent_id, ros_name=True)
 
 
-def msg_to_keyframe(msg: SubmapDescriptor) -> Keyframe:
-    """SubmapDescriptor -> Keyframe; raises ValueError when the content is inconsistent
-    (including an agent id that cannot name the agent's topics, see check_agent_id)."""
+def msg_to_keyframe(msg: SubmapDescriptor, limits: KeyframeLimits = _LIMITS) -> Keyframe:
+    """SubmapDescriptor (any descriptor encoding) -> Keyframe with a float32 descriptor; raises
+    ValueError when the content is inconsistent (including an agent id that cannot name the
+    agent's topics, see check_agent_id), automerge_core.link.validate.Rejection when a compact
+    descriptor does not decode (its reason: bad_encoding, bad_payload, ...)."""
     check_agent_id(msg.agent_id)
-    descriptor = np.asarray(msg.descriptor, dtype=np.float32)
+    descriptor = decode_descriptor(msg.descriptor_encoding, msg.descriptor, msg.descriptor_payload, msg.dim, limits)
     if descriptor.shape != (int(msg.dim),):
         raise ValueError(f"descriptor has {descriptor.shape[0]} values, dim says {msg.dim}")
     if not math.isfinite(msg.distance_m):
@@ -194,3 +224,40 @@ def msg_to_keyframe(msg: SubmapDescriptor) -> Keyframe:
         yaw_hint_rad=float(msg.yaw_hint_rad),
         link=_link_of(msg),
     )
+
+
+def geometry_to_msg(points: np.ndarray, agent_id: str, segment_id: str, index: int, stamp_ns: int,
+                    frame_id: str, wire: WireConfig | None = None) -> KeyframeGeometry:
+    """A keyframe's sub-map [m, keyframe frame] -> KeyframeGeometry in ``wire``'s geometry
+    encoding (None: PointCloud2, the format before encodings; a sub-map the compact encoding
+    cannot hold goes as PointCloud2 too, see automerge_core.link.wire.pack_geometry)."""
+    out = KeyframeGeometry()
+    out.header.stamp = ns_to_stamp(stamp_ns)
+    out.header.frame_id = frame_id
+    out.agent_id, out.segment_id, out.keyframe_index = agent_id, segment_id, int(index)
+    code, payload = pack_geometry(points, wire) if wire is not None else (GEOMETRY_POINTCLOUD2, b"")
+    out.encoding = code
+    if code == GEOMETRY_POINTCLOUD2:
+        out.points = points_to_cloud(points, frame_id, stamp_ns)
+    else:
+        out.points.header = out.header  # an empty cloud: width 0, no fields, no data
+        out.payload = payload
+    return out
+
+
+def msg_to_geometry(msg: KeyframeGeometry, limits: KeyframeLimits = _LIMITS) -> np.ndarray:
+    """KeyframeGeometry (any encoding) -> (N, 3) float32 points in the keyframe frame; raises
+    automerge_core.errors.InputError (a Rejection with its reason for the compact encoding)
+    when malformed."""
+    cloud = int(msg.points.width) * int(msg.points.height) or len(msg.points.data)
+    points = unpack_geometry(msg.encoding, cloud, msg.payload, limits)
+    if points is None:
+        return cloud_to_scan(msg.points).points.astype(np.float32)
+    return points
+
+
+def serialized_size(msg: object) -> int:
+    """Bytes of ``msg`` serialized as it crosses the network (CDR, without the DDS/RTPS headers)."""
+    from rclpy.serialization import serialize_message
+
+    return len(serialize_message(msg))

@@ -15,6 +15,7 @@ import numpy as np
 import rclpy
 from rclpy.node import Node
 
+from automerge_core.errors import InputError
 from automerge_msgs.msg import SubmapDescriptor
 from automerge_ros import qos
 from automerge_ros.conversions import msg_to_keyframe
@@ -32,7 +33,7 @@ class DescriptorEcho(Node):
     def _on_msg(self, msg: SubmapDescriptor) -> None:
         try:
             kf = msg_to_keyframe(msg)
-        except ValueError as exc:
+        except (ValueError, InputError) as exc:  # InputError: a compact payload that does not decode
             self.get_logger().warn(f"malformed descriptor: {exc}")
             return
         line = {

@@ -16,7 +16,10 @@ Service     /automerge/save_results (SaveResults): write the offline outputs.
 The node is an adapter around automerge_core.server.merge_server.MergeServer; the store file
 makes it restartable with nothing lost. Each descriptor's agent_id must be its
 segment's agent; with ``auth.require_hmac`` its HMAC must verify with that
-agent's key (automerge_core.link.auth). What fails is dropped and counted by reason.
+agent's key (automerge_core.link.auth). Descriptors and geometry arrive in any wire
+encoding (automerge_core.link.wire: float32 or compact descriptors, PointCloud2 or
+compressed points); the server compares the decoded float32 values. What fails is
+dropped and counted by reason.
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ from std_msgs.msg import String
 
 from automerge_core.link.auth import load_keys, verify_tag
 from automerge_core.link.segment_ids import agent_of as _agent_of
+from automerge_core.link.validate import Rejection
 from automerge_core.errors import InputError
 from automerge_core.eval.report import write_outputs
 from automerge_core.offline.merge import build_outputs, cluster_map
@@ -52,14 +56,16 @@ from automerge_msgs.msg import (
 )
 from automerge_msgs.srv import SaveResults
 from automerge_ros import qos
-from automerge_ros.conversions import T_to_pose, cloud_to_scan, descriptor_fields, msg_to_keyframe, points_to_cloud
+from automerge_ros.conversions import (
+    T_to_pose,
+    descriptor_fields,
+    msg_to_geometry,
+    msg_to_keyframe,
+    points_to_cloud,
+    serialized_size,
+)
 from automerge_ros.params import declare_config, reject_unknown_parameters
 from automerge_ros.runtime import run_node
-
-
-# Serialized size of the fixed fields (header, ids, pose, ...) beyond the payload arrays.
-_DESCRIPTOR_OVERHEAD_B = 160
-_GEOMETRY_OVERHEAD_B = 200
 
 
 class ServerNode(Node):
@@ -111,7 +117,7 @@ class ServerNode(Node):
         self._requested: dict[tuple[str, int], float] = {}
         self._dirty = True
         self._rejected: dict[str, int] = {}  # node-level rejections by reason
-        self._bytes: dict[str, dict[str, int]] = {}  # segment -> bytes received per kind
+        self._bytes: dict[str, dict[str, int]] = {}  # segment -> serialized bytes received per kind
         # for the report's timeline (bounded: one float per keyframe, the last 10,000 updates)
         self._arrived: dict[str, dict[int, float]] = {}
         self._overlap_events: dict[str, dict] = {}
@@ -121,14 +127,17 @@ class ServerNode(Node):
             f"merge server up (store: {self.store_path or 'in memory'}; "
             f"descriptor HMAC {'required, ' + str(len(self.keys)) + ' agent keys' if self.keys else 'off'})")
 
-    def _reject(self, reason: str, detail: str) -> None:
+    def _reject(self, reason: str, detail: str, what: str = "descriptor") -> None:
         self._rejected[reason] = self._rejected.get(reason, 0) + 1
         self._dirty = True  # the status reports the count
-        self.get_logger().warn(f"rejected descriptor ({reason}): {detail}", throttle_duration_sec=5.0)
+        self.get_logger().warn(f"rejected {what} ({reason}): {detail}", throttle_duration_sec=5.0)
 
     def _on_descriptor(self, msg: SubmapDescriptor) -> None:
         try:
-            kf = msg_to_keyframe(msg)
+            kf = msg_to_keyframe(msg, self.server.limits)
+        except Rejection as exc:  # a compact descriptor that does not decode: counted by its reason
+            self._reject(exc.reason, f"from {msg.agent_id!r}: {exc}")
+            return
         except (ValueError, InputError) as exc:
             self._reject("malformed", f"from {msg.agent_id!r}: {exc}")
             return
@@ -146,7 +155,7 @@ class ServerNode(Node):
                 return
         before = self.server.stats.get("duplicates", 0)
         if self.server.add_keyframe(kf):
-            self._count_bytes(kf.segment_id, "descriptor", 4 * len(msg.descriptor) + _DESCRIPTOR_OVERHEAD_B)
+            self._count_bytes(kf.segment_id, "descriptor", serialized_size(msg))
             self._arrived.setdefault(kf.segment_id, {})[int(kf.index)] = time.time()
             self._dirty = True
         elif self.server.stats.get("duplicates", 0) == before:  # a duplicate is a re-send, not an error
@@ -159,12 +168,15 @@ class ServerNode(Node):
         if key not in self._requested:
             return
         try:
-            points = cloud_to_scan(msg.points).points.astype(np.float32)
+            points = msg_to_geometry(msg, self.server.limits)
+        except Rejection as exc:  # asked again after the request timeout
+            self._reject(exc.reason, f"{key}: {exc}", "geometry")
+            return
         except (InputError, ValueError) as exc:
-            self.get_logger().warn(f"malformed geometry for {key}: {exc}", throttle_duration_sec=5.0)
+            self._reject("malformed_geometry", f"{key}: {exc}", "geometry")
             return
         self.server.add_geometry(msg.segment_id, int(msg.keyframe_index), points)
-        self._count_bytes(msg.segment_id, "geometry", len(msg.points.data) + _GEOMETRY_OVERHEAD_B)
+        self._count_bytes(msg.segment_id, "geometry", serialized_size(msg))
         del self._requested[key]
         self._dirty = True
         if not self._requested:

@@ -17,7 +17,7 @@ from automerge_core.io.tum import read_tum
 from automerge_core.link.segment_ids import agent_of
 
 __all__ = ["evaluate_outputs", "evaluate_run", "load_outputs", "write_markdown_report", "expected_clusters",
-           "clusters_match", "judge", "time_to_merge", "plot_against_ground_truth"]
+           "clusters_match", "judge", "time_to_merge", "plot_against_ground_truth", "bytes_per_km"]
 
 
 _base = agent_of  # the recording a (sub-)segment comes from: "seg", "seg#1", ... -> "seg"
@@ -328,9 +328,28 @@ def evaluate_run(out_dir: Path, gt: Any, *, rate: float = 1.0) -> dict[str, Any]
     result["server_updates"] = (outputs.extra.get("timeline") or {}).get("updates")
     sent = outputs.extra.get("bytes_received", {})
     if sent:
-        result["bytes_per_km"] = {s: round(sum(v.values()) / max(1e-9, gt.segments[s]["length_m"] / 1000.0))
-                                  for s, v in sent.items() if s in gt.segments}  # whole recordings only
+        lengths = {s: gt.segments[s]["length_m"] for s in sent if s in gt.segments}  # whole recordings only
+        split = bytes_per_km(sent, lengths)
+        result["bytes_per_km"] = {s: v["total"] for s, v in split.items()}
+        result["bytes_per_km_split"] = split
     return result
+
+
+def bytes_per_km(received: dict[str, dict[str, int]], lengths_m: dict[str, float]) -> dict[str, dict[str, int]]:
+    """Bytes per km driven of each segment in ``lengths_m``, by kind: ``{segment: {"descriptor",
+    "geometry", "total"}}``.
+
+    received: the server node's ``bytes_received`` (report.json: per segment the serialized
+    bytes of every descriptor it stored and of every sub-map it asked for and got);
+    lengths_m: each segment's length driven [m] (ground truth).
+    """
+    out = {}
+    for s, length in lengths_m.items():
+        v = received.get(s, {})
+        km = max(1e-9, float(length) / 1000.0)
+        d, g = int(v.get("descriptor", 0)), int(v.get("geometry", 0))
+        out[s] = {"descriptor": round(d / km), "geometry": round(g / km), "total": round((d + g) / km)}
+    return out
 
 
 def write_markdown_report(path: Path, report: dict[str, Any], dataset: Path) -> None:
@@ -376,7 +395,10 @@ def write_markdown_report(path: Path, report: dict[str, Any], dataset: Path) -> 
                   f"(lost {t['lost']}; {t['resent']} re-sent after missing acknowledgements).", ""]
     if ev.get("bytes_per_km"):
         lines += ["", "## Bandwidth (descriptors + requested geometry, per km driven)", ""]
-        lines += [f"- {s}: {v / 1000:.1f} kB/km" for s, v in ev["bytes_per_km"].items()]
+        split = ev.get("bytes_per_km_split", {})
+        lines += [f"- {s}: {v / 1000:.1f} kB/km" + (f" (descriptors {split[s]['descriptor'] / 1000:.1f}, geometry "
+                                                   f"{split[s]['geometry'] / 1000:.1f})" if s in split else "")
+                  for s, v in ev["bytes_per_km"].items()]
     lines += ["", "## Timings", "", f"- {ev.get('timings_s')}", f"- server: {report.get('timings_s')}", "",
               "## Files", "", "- `report.json`, `trajectories/*.tum` (merged keyframes, map frame of the cluster),",
               "  `odometry/*.tum` (before merging), `global_paths/*.tum` and `global_poses/<agent>/<frame>.tum`"

@@ -13,7 +13,10 @@ own entry)::
 
 ``automerge keygen robot1 robot2 --out keys.yaml`` writes one. The tag covers
 the wire values of every field the server uses (not the header frame), so a
-changed bit anywhere fails it. This authenticates, it does not encrypt: use
+changed bit anywhere fails it: for a compact descriptor (automerge_core.link.wire)
+its encoding and payload bytes as sent, while a float32 descriptor signs exactly as
+before encodings existed, so old-format messages keep their tags. The keyframe
+geometry answers are not signed. This authenticates, it does not encrypt: use
 SROS2 / DDS Security for confidentiality where the ROS install has it.
 """
 
@@ -124,13 +127,18 @@ def descriptor_tag(
     link_from_segment: str = "",
     link_pose: Sequence[float] = (),
     link_covariance: Sequence[float] = (),
+    descriptor_encoding: int = 0,
+    descriptor_payload: bytes | bytearray | memoryview = b"",
 ) -> bytes:
     """HMAC-SHA256 over the descriptor's wire fields.
 
     pose: position x, y, z and orientation x, y, z, w as sent (float64), so the
     tag does not depend on a pose -> matrix -> pose round trip. The segment link's
     fields (pose as 7 values, covariance as 36) are covered when the link is set;
-    a keyframe without one signs as before links existed.
+    a keyframe without one signs as before links existed. Likewise the descriptor's
+    wire encoding and payload (automerge_core.link.wire): covered when the encoding is
+    not float32 (0) or a payload is present, so a float32 descriptor signs as before
+    encodings existed; an encoded one has an empty ``descriptor``.
     """
     if len(pose) != 7:
         raise ValueError("pose must hold 7 values (x, y, z, qx, qy, qz, qw)")
@@ -145,6 +153,9 @@ def descriptor_tag(
             raise ValueError("a link needs a 7-value pose and a 36-value covariance")
         parts += [b"link", _text(link_from_segment), struct.pack("<7d", *map(float, link_pose)),
                   struct.pack("<36d", *map(float, link_covariance))]
+    payload = bytes(descriptor_payload)
+    if int(descriptor_encoding) or payload:
+        parts += [b"wire", struct.pack("<BI", int(descriptor_encoding), len(payload)), payload]
     return hmac.new(key, b"".join(parts), hashlib.sha256).digest()
 
 

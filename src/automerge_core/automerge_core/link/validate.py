@@ -51,6 +51,20 @@ divided by its norm (as it always was), so stored vectors are unit to float32
 precision.
 
 :func:`check_geometry` checks a sub-map (``bad_geometry``, ``oversized_geometry``).
+
+Decoding the compact wire format (automerge_core.link.wire) raises the same
+:class:`Rejection`, before any of the checks above, with these reasons besides
+``nan_descriptor``, ``zero_descriptor``, ``not_unit_descriptor`` and ``oversized_*``:
+
+==================== ===============================================================
+bad_encoding         a descriptor or geometry encoding this server does not know
+bad_payload          a descriptor payload of the wrong length for its encoding and dim,
+                     values in both descriptor[] and the payload, a non-finite or
+                     non-positive int8 scale; a geometry message with points and payload
+bad_geometry_payload a geometry payload with a short header, a resolution outside
+                     [0.1 mm, 1 m], or a zstd frame that is corrupt, does not announce
+                     its size, or holds another size than its point count needs
+==================== ===============================================================
 """
 
 from __future__ import annotations
