@@ -1,7 +1,8 @@
 """Bytes on the wire per km per robot, before (float32 + PointCloud2) and after (compact wire format).
 
     python bench/wire_bytes.py --work /tmp/eval_demo7 [--work DIR ...] [--descriptor-encoding float16]
-                               [--recall-descriptors fused]
+                               [--recall-descriptors fused] [--resolution-m 0.01] [--zstd-level 3]
+    python bench/wire_bytes.py --held-out demo:99:hdl64 --held-out-cache /tmp/place_cache
 
 WORK is a folder of bench/eval_sim.py (simulated bags, ground truth and the agents'
 keyframes cached in keyframes.pkl: real keyframes with their wire sub-maps). For each
@@ -21,7 +22,9 @@ cosine comparison, correct within 10 m, queries with another segment's keyframe 
 8 m) with the agents' descriptors as float32 and decoded from float16 and int8; the
 merge of each format (clusters, merged keyframe ATE per cluster); geometry encode and
 decode time per keyframe; and the point error of the quantization (max per axis and
-RMS of the 3-D error, m). Asserts nothing.
+RMS of the 3-D error, m). With --held-out: `automerge eval-place`'s rotation x
+translation grid (the README's place-recognition protocol) on that simulated city, each
+descriptor as float32 and decoded from float16 and int8 (mean Recall@1). Asserts nothing.
 """
 
 from __future__ import annotations
@@ -79,6 +82,31 @@ def _recall(work: Path, recompute: str = "") -> dict[str, float]:
     return out
 
 
+def _held_out(spec: str, cache: Path | None, names: list[str], max_queries: int) -> dict:
+    """``automerge eval-place``'s rotation x translation grid on a simulated held-out city (the
+    README's place-recognition protocol), each descriptor as float32 and decoded from float16
+    and int8: mean Recall@1 per descriptor and encoding."""
+    from automerge_core.cli.train import simulated_set
+    from automerge_core.descriptor.evaluation import Embedder, EvalConfig, evaluate_submaps, make_embedders
+
+    def wrapped(base: Embedder, enc: str, cache_codes: dict) -> Embedder:
+        def encode(clouds):
+            if cache_codes.get("clouds") is not clouds:  # one base encoding for the three wrappers
+                cache_codes["clouds"], cache_codes["codes"] = clouds, base.encode(clouds)
+            codes = np.asarray(cache_codes["codes"], dtype=np.float32)
+            return np.stack([decode_descriptor(*encode_descriptor(c, enc), len(c)) for c in codes])
+
+        return Embedder(f"{base.name}@{enc}", encode, base.score)
+
+    embedders = []
+    for base in make_embedders(names):
+        shared: dict = {}
+        embedders += [wrapped(base, enc, shared) for enc in ("float32", "float16", "int8")]
+    res = evaluate_submaps(simulated_set(spec, cache), embedders, EvalConfig(max_queries=max_queries))
+    return {name: round(r["mean_recall_at_1"], 4) for name, r in res["descriptors"].items()} | {
+        "queries": res["dataset"]["queries"]}
+
+
 def _run_format(kfs: dict, wire: WireConfig | None, signed: bool) -> tuple[dict, object, dict]:
     """The server offline on what the messages of one format carry; (bytes per segment, result, stats)."""
     desc_enc = wire.descriptor_encoding if wire else "float32"
@@ -113,7 +141,9 @@ def _run_format(kfs: dict, wire: WireConfig | None, signed: bool) -> tuple[dict,
             t_dec.append(t2 - t1)
             requested += 1
             srv.add_geometry(s, i, points)
-            received.setdefault(s, {"descriptor": 0, "geometry": 0})["geometry"] += serialized_size(g)
+            per = received.setdefault(s, {"descriptor": 0, "geometry": 0})
+            per["geometry"] += serialized_size(g)
+            per["geometry_messages"] = per.get("geometry_messages", 0) + 1
     stats = {"geometry_requested": requested, "geometry_encode_ms": 1e3 * float(np.mean(t_enc or [0])),
              "geometry_decode_ms": 1e3 * float(np.mean(t_dec or [0]))}
     return received, r, stats
@@ -122,9 +152,9 @@ def _run_format(kfs: dict, wire: WireConfig | None, signed: bool) -> tuple[dict,
 def _by_recording(received: dict) -> dict:
     out: dict[str, dict[str, int]] = {}
     for s, v in received.items():
-        acc = out.setdefault(s.split("#")[0], {"descriptor": 0, "geometry": 0})
+        acc = out.setdefault(s.split("#")[0], {})
         for kind, n in v.items():
-            acc[kind] += n
+            acc[kind] = acc.get(kind, 0) + n
     return out
 
 
@@ -153,7 +183,7 @@ def _quantization(kfs: dict, wire: WireConfig) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--work", type=Path, action="append", required=True)
+    ap.add_argument("--work", type=Path, action="append", default=[])
     ap.add_argument("--descriptor-encoding", default=WireConfig().descriptor_encoding,
                     help="the compact descriptor encoding (float16 or int8; default: the agent config's)")
     ap.add_argument("--resolution-m", type=float, default=WireConfig().geometry_resolution_m)
@@ -162,10 +192,27 @@ def main() -> int:
     ap.add_argument("--recall-descriptors", default="",
                     help="comma-separated registry names whose recall is measured as well, recomputed from the "
                          "wire sub-maps (e.g. fused; the bytes and the merge use the agents' own descriptors)")
+    ap.add_argument("--held-out", default="", metavar="PRESET:SEED:LIDAR",
+                    help="also the place-recognition protocol of `automerge eval-place` on this simulated city "
+                         "(the README's held-out city: demo:99:hdl64), each descriptor as float32, float16, int8")
+    ap.add_argument("--held-out-descriptors", default="fused,bev_spectrum")
+    ap.add_argument("--held-out-cache", type=Path, default=None, help="cache of the simulated sub-map set")
+    ap.add_argument("--max-queries", type=int, default=300, help="held-out queries at most")
     args = ap.parse_args()
     wire = WireConfig(descriptor_encoding=args.descriptor_encoding, geometry_resolution_m=args.resolution_m,
                       zstd_level=args.zstd_level)
     wire.validate()
+    if args.held_out:
+        names = [n for n in args.held_out_descriptors.split(",") if n]
+        held = _held_out(args.held_out, args.held_out_cache, names, args.max_queries)
+        print(f"held-out city {args.held_out} ({held['queries']} queries, mean Recall@1 over the rotation x "
+              f"translation grid):")
+        for name in names:
+            r = [held[f"{name}@{enc}"] for enc in ("float32", "float16", "int8")]
+            print(f"  {name}: float32 {r[0]:.4f}, float16 {r[1]:.4f} ({r[1] - r[0]:+.4f}), int8 {r[2]:.4f} "
+                  f"({r[2] - r[0]:+.4f})")
+        if args.held_out_cache:
+            (args.held_out_cache / "wire_recall.json").write_text(json.dumps(held, indent=1) + "\n")
     all_out = {}
     for work in args.work:
         kfs = pickle.loads((work / "keyframes.pkl").read_bytes())
@@ -198,7 +245,8 @@ def main() -> int:
                   f"{time.perf_counter() - t0:.0f} s):")
             for s, v in split.items():
                 print(f"    {s}: descriptors {v['descriptor'] / 1000:6.1f} kB/km (= B/m), "
-                      f"geometry {v['geometry'] / 1000:7.1f} kB/km, total {v['total'] / 1e6:.3f} MB/km")
+                      f"geometry {v['geometry'] / 1000:7.1f} kB/km ({v['geometry_messages']} sub-maps), "
+                      f"total {v['total'] / 1e6:.3f} MB/km")
             tot = [v["total"] for v in split.values()]
             desc = [v["descriptor"] for v in split.values()]
             dim = next(len(k.descriptor) for ks in kfs.values() for k in ks)

@@ -185,8 +185,11 @@ class ServerNode(Node):
             self._on_timer()
 
     def _count_bytes(self, segment: str, kind: str, n: int) -> None:
-        per = self._bytes.setdefault(segment, {"descriptor": 0, "geometry": 0})
+        """Serialized bytes and messages per segment and kind (the report's bytes_received)."""
+        per = self._bytes.setdefault(segment, {"descriptor": 0, "geometry": 0, "descriptor_messages": 0,
+                                                "geometry_messages": 0})
         per[kind] += int(n)
+        per[f"{kind}_messages"] += 1
 
     def _request_geometry(self) -> None:
         now = time.monotonic()

@@ -337,18 +337,19 @@ def evaluate_run(out_dir: Path, gt: Any, *, rate: float = 1.0) -> dict[str, Any]
 
 def bytes_per_km(received: dict[str, dict[str, int]], lengths_m: dict[str, float]) -> dict[str, dict[str, int]]:
     """Bytes per km driven of each segment in ``lengths_m``, by kind: ``{segment: {"descriptor",
-    "geometry", "total"}}``.
+    "geometry", "total", "geometry_messages"}}`` (the last one a count, not per km).
 
     received: the server node's ``bytes_received`` (report.json: per segment the serialized
-    bytes of every descriptor it stored and of every sub-map it asked for and got);
-    lengths_m: each segment's length driven [m] (ground truth).
+    bytes of every descriptor it stored and of every sub-map it asked for and got, and how
+    many of each); lengths_m: each segment's length driven [m] (ground truth).
     """
     out = {}
     for s, length in lengths_m.items():
         v = received.get(s, {})
         km = max(1e-9, float(length) / 1000.0)
         d, g = int(v.get("descriptor", 0)), int(v.get("geometry", 0))
-        out[s] = {"descriptor": round(d / km), "geometry": round(g / km), "total": round((d + g) / km)}
+        out[s] = {"descriptor": round(d / km), "geometry": round(g / km), "total": round((d + g) / km),
+                  "geometry_messages": int(v.get("geometry_messages", 0))}
     return out
 
 
