@@ -82,6 +82,39 @@ def _recall(work: Path, recompute: str = "") -> dict[str, float]:
     return out
 
 
+def _variants(kfs: dict) -> None:
+    """Bytes per point of the codec variants tried for the geometry, on every 10th sub-map."""
+    import lz4.frame
+    import zstandard
+
+    subs = [k.submap for ks in kfs.values() for k in ks if k.submap is not None and len(k.submap)][::10]
+
+    def planes(u: np.ndarray) -> bytes:
+        return np.ascontiguousarray(u.astype("<u2").T).view(np.uint8).reshape(3, -1, 2).transpose(0, 2, 1).tobytes()
+
+    for r in (0.01, 0.02, 0.05):
+        sizes: dict[str, list[float]] = {}
+        for p in subs:
+            q = np.rint(p.astype(np.float64) / r).astype(np.int64)
+            u = q - q.min(axis=0)
+            d = np.diff(u, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int16).astype(np.int32)
+            zz = (d << 1) ^ (d >> 15)
+            for name, data in (("int16, zstd 3", u.astype("<u2").tobytes()),
+                               ("int16 byte planes, zstd 3", planes(u)),
+                               ("differences, byte planes, lz4", None),
+                               ("differences, byte planes, zstd 3", None),
+                               ("differences, byte planes, zstd 19", None)):
+                if data is None:
+                    data = planes(zz)
+                if "lz4" in name:
+                    n = len(lz4.frame.compress(data))
+                else:
+                    n = len(zstandard.ZstdCompressor(level=19 if "19" in name else 3).compress(data))
+                sizes.setdefault(name, []).append(n / len(p))
+        print(f"  codec variants at {r} m ({len(subs)} sub-maps): " +
+              "; ".join(f"{k} {np.mean(v):.2f}" for k, v in sizes.items()) + " B/point")
+
+
 def _held_out(spec: str, cache: Path | None, names: list[str], max_queries: int) -> dict:
     """``automerge eval-place``'s rotation x translation grid on a simulated held-out city (the
     README's place-recognition protocol), each descriptor as float32 and decoded from float16
@@ -198,6 +231,7 @@ def main() -> int:
     ap.add_argument("--held-out-descriptors", default="fused,bev_spectrum")
     ap.add_argument("--held-out-cache", type=Path, default=None, help="cache of the simulated sub-map set")
     ap.add_argument("--max-queries", type=int, default=300, help="held-out queries at most")
+    ap.add_argument("--variants", action="store_true", help="also the geometry codec variants tried (B/point)")
     args = ap.parse_args()
     wire = WireConfig(descriptor_encoding=args.descriptor_encoding, geometry_resolution_m=args.resolution_m,
                       zstd_level=args.zstd_level)
@@ -219,6 +253,8 @@ def main() -> int:
         gt = load_ground_truth(work)
         lengths = {s: gt.segments[s]["length_m"] for s in {n.split("#")[0] for n in kfs} if s in gt.segments}
         out: dict = {"recall": _recall(work), "quantization": _quantization(kfs, wire)}
+        if args.variants:
+            _variants(kfs)
         for name in [n for n in args.recall_descriptors.split(",") if n]:
             out[f"recall_{name}"] = _recall(work, name)
         for key in [k for k in out if k.startswith("recall")]:

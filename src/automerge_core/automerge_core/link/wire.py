@@ -37,7 +37,7 @@ Keyframe geometry (``KeyframeGeometry.encoding``; the payload in ``payload``, ``
     sub-maps are voxel centroids ordered by voxel key, so consecutive points are close and
     their differences small; the byte planes put the (mostly zero) high bytes together. At
     1 cm: 3.1 bytes per point (zstd level 3) against 12 for float32, 3.6 without the
-    differences, 5.4 with neither; lz4 4.3. Quantizing to 1 cm moves a point by at most
+    differences, 5.4 with neither; lz4 3.8. Quantizing to 1 cm moves a point by at most
     5 mm per axis, far below the 1 m voxels the sub-map was downsampled to and the
     registration's correspondence distances. A sub-map wider than 65,534 resolution steps
     along an axis (655 m at 1 cm, where sub-maps have a 50 m radius) does not fit int16:
