@@ -8,7 +8,7 @@
   <license>Apache-2.0</license>
 
   <!-- The Python dependencies of setup.py (install_requires), by rosdep key where one exists;
-       rosbags and kiss-icp come from pip (requirements.lock), as do the extras torch and open3d. -->
+       rosbags, kiss-icp and zstandard come from pip (requirements.lock), as do the extras torch and open3d. -->
   <exec_depend>python3-numpy</exec_depend>
   <exec_depend>python3-scipy</exec_depend>
   <exec_depend>python3-yaml</exec_depend>

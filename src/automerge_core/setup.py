@@ -21,6 +21,7 @@ setup(
         "matplotlib>=3.7",  # merge outputs' plots/ (default on)
         "tqdm>=4.60",
         "foxglove-sdk>=0.30",  # results.mcap and the live view (automerge_core.view)
+        "zstandard>=0.22",  # the compact wire format's geometry (automerge_core.link.wire)
     ],
     extras_require={
         # the network descriptors ("fused", "point", "projection"), `automerge train`, `automerge eval-place`
