@@ -2,9 +2,10 @@
 
 Prints the real-time factor (sensor time / processing time) split into
 odometry, sub-map and descriptor, and the bytes per km the agent sends:
-descriptor messages (SubmapDescriptor, estimated from its fields) plus the
-geometry of the keyframes the server requests (the downsampled sub-maps as
-PointCloud2 x, y, z float32), for an assumed fraction of requested keyframes.
+descriptor messages (SubmapDescriptor) plus the geometry of the keyframes the
+server requests (the downsampled sub-maps), for an assumed fraction of requested
+keyframes, in the agent's default wire format (automerge_core.link.wire: the payloads
+encoded as sent) and as float32 + PointCloud2 (the format before it).
 
     python bench/bench_agent.py                    # generates the tiny preset in a temp dir
     python bench/bench_agent.py --bag DIR/seg_00   # an existing VLP-16 bag
@@ -22,11 +23,15 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.agent.pipeline import AgentConfig, AgentPipeline, run_agent_on_bag
+from automerge_core.link.wire import WireConfig, encode_descriptor, encode_geometry
 
-# SubmapDescriptor without the vector: header (~24 B + frame id), agent/segment ids
-# (~2 x 16 B), index, Pose (7 x 8 B), distance, model name, dim, yaw hint, CDR overhead.
-_DESCRIPTOR_FIXED_BYTES = 24 + 32 + 4 + 56 + 8 + 16 + 4 + 4 + 40
-_POINTCLOUD2_FIXED_BYTES = 200
+# Serialized (CDR) bytes beyond the payloads, measured with automerge_ros.conversions.serialized_size
+# (the server node's accounting): a SubmapDescriptor's header, ids, pose, distance, model, the
+# segment link's PoseWithCovariance (344 B, sent on every keyframe), an empty HMAC; a
+# KeyframeGeometry's header and ids with its PointCloud2 (fields x, y, z) or empty cloud.
+_DESCRIPTOR_FIXED_BYTES = 524
+_POINTCLOUD2_FIXED_BYTES = 184
+_COMPACT_GEOMETRY_FIXED_BYTES = 124
 
 
 def main() -> int:
@@ -69,8 +74,14 @@ def main() -> int:
     t = pipe.timings_s
     compute = sum(t.values())
     km = max(pipe.distance_m, 1e-9) / 1000.0
-    desc_bytes = sum(_DESCRIPTOR_FIXED_BYTES + 4 * k.descriptor.size for k in kfs)
-    geo_bytes = args.request_fraction * sum(_POINTCLOUD2_FIXED_BYTES + 12 * len(k.submap) for k in kfs)
+    wire = WireConfig()
+    desc_before = sum(_DESCRIPTOR_FIXED_BYTES + 4 * k.descriptor.size for k in kfs)
+    geo_before = args.request_fraction * sum(_POINTCLOUD2_FIXED_BYTES + 12 * len(k.submap) for k in kfs)
+    encoded = [encode_descriptor(k.descriptor, wire.descriptor_encoding) for k in kfs]
+    desc_bytes = sum(_DESCRIPTOR_FIXED_BYTES + 4 * len(values) + len(payload) for _, values, payload in encoded)
+    geo_bytes = args.request_fraction * sum(
+        _COMPACT_GEOMETRY_FIXED_BYTES + len(encode_geometry(k.submap, wire.geometry_resolution_m, wire.zstd_level))
+        for k in kfs)
     print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads or 'automatic'}")
     print(f"bag {bag}: {pipe.stats['scans']} scans, {sensor_s:.1f} s of data, {pipe.distance_m:.0f} m, "
           f"{len(kfs)} keyframes ({pipe.descriptor.name}, dim {pipe.descriptor.dim})")
@@ -80,11 +91,15 @@ def main() -> int:
           "the wall-clock figures depend on the machine's load)")
     for name, v in t.items():
         print(f"  {name:10s} {v:7.2f} s  {1000 * v / max(pipe.stats['scans_used'], 1):7.1f} ms/scan")
-    print(f"descriptor messages: {desc_bytes / km / 1024:.1f} KiB/km "
-          f"({desc_bytes / max(len(kfs), 1):.0f} B each)")
-    print(f"requested geometry ({args.request_fraction:.0%} of keyframes, mean "
-          f"{np.mean([len(k.submap) for k in kfs]):.0f} points): {geo_bytes / km / 1024:.1f} KiB/km")
-    print(f"total sent: {(desc_bytes + geo_bytes) / km / 1024:.1f} KiB/km")
+    n = max(len(kfs), 1)
+    print(f"wire format {wire.descriptor_encoding} + {wire.geometry_encoding} (before: float32 + pointcloud2):")
+    print(f"  descriptor messages: {desc_bytes / km / 1000:.1f} kB/km ({desc_bytes / n:.0f} B each; before "
+          f"{desc_before / km / 1000:.1f} kB/km, {desc_before / n:.0f} B)")
+    print(f"  requested geometry ({args.request_fraction:.0%} of keyframes, mean "
+          f"{np.mean([len(k.submap) for k in kfs]):.0f} points): {geo_bytes / km / 1000:.1f} kB/km "
+          f"(before {geo_before / km / 1000:.1f} kB/km)")
+    print(f"  total sent: {(desc_bytes + geo_bytes) / km / 1000:.1f} kB/km (before "
+          f"{(desc_before + geo_before) / km / 1000:.1f} kB/km)")
     if tmp is not None:
         tmp.cleanup()
     return 0

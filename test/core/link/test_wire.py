@@ -78,7 +78,9 @@ def test_malformed_descriptor_payloads_are_rejected_with_their_reason():
         ("nan_descriptor", (DESCRIPTOR_FLOAT16, [], np.full(325, np.inf, "<f2").tobytes(), 325)),
         ("zero_descriptor", (DESCRIPTOR_FLOAT16, [], bytes(650), 325)),
         ("not_unit_descriptor", (DESCRIPTOR_FLOAT16, [], (2 * v).astype("<f2").tobytes(), 325)),
-        ("not_unit_descriptor", (DESCRIPTOR_INT8, [], struct.pack("<ff", 0.0, 0.01) + bytes([100]) * 325, 325)),
+        ("bad_payload", (DESCRIPTOR_INT8, [], struct.pack("<ff", 0.0, 0.01) + i8[8:], 325)),  # scale > 1/127
+        ("bad_payload", (DESCRIPTOR_INT8, [], struct.pack("<ff", 1.5, 0.001) + i8[8:], 325)),
+        ("not_unit_descriptor", (DESCRIPTOR_INT8, [], struct.pack("<ff", 0.0, 0.0078) + bytes([100]) * 325, 325)),
         ("oversized_descriptor", (DESCRIPTOR_FLOAT16, [], b"", 2**20)),
     ]
     for reason, args in cases:

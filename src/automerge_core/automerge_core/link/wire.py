@@ -92,6 +92,7 @@ GEOMETRY_ENCODINGS = {"pointcloud2": GEOMETRY_POINTCLOUD2, "int16_zstd": GEOMETR
 _GEOMETRY_HEADER = struct.Struct("<If3i")  # count, resolution_m, origin (3 x int32, resolution units)
 _INT8_HEADER = struct.Struct("<ff")  # offset, scale
 _INT16_MAX = 32767
+_MAX_INT8_SCALE = (1.0 + 1e-6) / 127.0
 _LIMITS = KeyframeLimits()  # the server's defaults
 # A resolution the decoder accepts [m]: finer than 0.1 mm or coarser than 1 m is no sub-map of ours.
 _MIN_RESOLUTION_M, _MAX_RESOLUTION_M = 1e-4, 1.0
@@ -171,7 +172,8 @@ def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray 
     float32 returns ``descriptor[]`` as it came (validate.check_keyframe checks it); a
     quantized vector is checked for being unit within ``limits.unit_tolerance`` plus its
     quantization's bound and returned divided by its norm. Rejection: ``bad_encoding``
-    (unknown code), ``bad_payload`` (wrong length, values in both fields, non-finite scale),
+    (unknown code), ``bad_payload`` (wrong length, values in both fields, an int8 offset or
+    scale that no unit vector has),
     ``nan_descriptor``, ``zero_descriptor``, ``not_unit_descriptor``, ``oversized_descriptor``.
     """
     enc = int(encoding)
@@ -199,8 +201,11 @@ def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray 
             raise Rejection("bad_payload", f"{len(data)} payload bytes for {dim} int8 entries "
                                            f"({_INT8_HEADER.size + dim} expected)")
         offset, scale = _INT8_HEADER.unpack_from(data)
-        if not (math.isfinite(offset) and math.isfinite(scale) and 0.0 < scale <= 1.0):
-            raise Rejection("bad_payload", f"int8 offset {offset} and scale {scale} (0 < scale <= 1 required)")
+        # a unit vector's entries span at most [-1, 1]: 254 steps of at most 1/127
+        if not (math.isfinite(offset) and math.isfinite(scale) and 0.0 < scale <= _MAX_INT8_SCALE
+                and abs(offset) <= 1.0):
+            raise Rejection("bad_payload", f"int8 offset {offset} and scale {scale} (|offset| <= 1 and "
+                                           f"0 < scale <= 1/127 required)")
         codes = np.frombuffer(data, dtype=np.int8, offset=_INT8_HEADER.size)
         v = (np.float32(offset) + np.float32(scale) * codes.astype(np.float32)).astype(np.float32)
         bound = 0.5 * scale * math.sqrt(dim)  # ||error|| <= half a step per entry
