@@ -416,8 +416,8 @@ def _fuzz_descriptor(rng: np.random.Generator, k: int, clock: _Clock) -> tuple[s
     kind = str(rng.choice([
         "bad_id", "long_id", "nan_descriptor", "inf_descriptor", "dim_disagrees", "other_dim", "empty_descriptor",
         "bad_quaternion", "bad_position", "random_model", "empty_model", "zero_descriptor", "nan_distance",
-        "conflict", "huge_index", "valid_weird", "agent_mismatch", "bad_agent_name",
-    ], p=[.11, .03, .08, .04, .08, .06, .04, .10, .05, .1, .03, .04, .04, .05, .08, .03, .02, .02]))
+        "conflict", "huge_index", "valid_weird", "agent_mismatch", "bad_agent_name", "bad_payload",
+    ], p=[.08, .03, .08, .04, .08, .06, .04, .10, .05, .1, .03, .04, .04, .05, .08, .03, .02, .02, .03]))
     accepted = False
     msg = _valid_msg(rng, seg, 0)
     if kind == "bad_id":  # unicode, control characters, empty, spaces, leading '#', a bad '#k' suffix
@@ -456,6 +456,11 @@ def _fuzz_descriptor(rng: np.random.Generator, k: int, clock: _Clock) -> tuple[s
             msg.model += "x"
     elif kind == "empty_model":
         msg.model = ""
+    elif kind == "bad_payload":  # a compact descriptor (automerge_core.link.wire) of random bytes or encoding
+        msg.descriptor = np.zeros(0, np.float32)
+        msg.descriptor_encoding = int(rng.choice([1, 2, int(rng.integers(3, 256))]))
+        n = int(rng.choice([0, 2 * DIM, 8 + DIM, int(rng.integers(1, 5000))]))
+        msg.descriptor_payload = rng.integers(0, 256, n, dtype=np.uint8).tobytes()
     elif kind == "zero_descriptor":
         msg.descriptor = np.zeros(DIM, np.float32)
     elif kind == "nan_distance":
