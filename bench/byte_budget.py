@@ -65,7 +65,8 @@ def _summary(name: str, report: dict, gt, budget_bps: float | None) -> dict:
     for seg, v in received.items():
         g = gt.segments.get(seg.split("#")[0])
         if g:
-            rates[seg] = sum(v.values()) / max(1e-9, (g["end_stamp_ns"] - g["start_stamp_ns"]) * 1e-9)
+            duration_s = max(1e-9, (g["end_stamp_ns"] - g["start_stamp_ns"]) * 1e-9)
+            rates[seg] = (v.get("descriptor", 0) + v.get("geometry", 0)) / duration_s
     return {
         "run": name, "budget_bytes_per_s": budget_bps, "exit": report.get("_exit"),
         "descriptor_bytes": desc, "geometry_bytes": geom, "mean_rate_bytes_per_s": rates,

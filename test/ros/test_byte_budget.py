@@ -18,7 +18,7 @@ from automerge_msgs.msg import KeyframeGeometry, KeyframeGeometryRequest, Submap
 from automerge_ros import qos  # noqa: E402
 from ros.procs import spawn, stop_process, tail  # noqa: E402
 
-RATE_BPS, BURST_B = 60_000, 60_000
+RATE_BPS, BURST_B = 20_000, 20_000  # sub-maps are about 26 kB in the compact wire format
 
 
 def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_dataset, ros_domain, repo_root,
@@ -57,7 +57,7 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
             return cond()
 
         # halfway through the drive, ask for the sub-maps of the first ten keyframes: about
-        # 1 MB, many seconds of budget, while the drive goes on making descriptors
+        # about 260 kB, many seconds of budget, while the drive goes on making descriptors
         assert spin_until(lambda: sum(k == "descriptor" for _, k, _, _ in arrivals) >= 10, 120), \
             tail(tmp_path / "agent.log")
         asked_at = time.monotonic()

@@ -21,6 +21,7 @@ from automerge_core.link.auth import SigningConfig
 from automerge_core.link.budget import BudgetConfig
 from automerge_core.link.outbox import OutboxConfig
 from automerge_core.link.sync import SyncConfig
+from automerge_core.link.wire import WireConfig
 from automerge_core.view.foxglove import ViewConfig
 
 __all__ = ["AgentNodeConfig", "ServerNodeConfig", "PlayerNodeConfig", "RecorderNodeConfig", "FleetStatusNodeConfig",
@@ -50,6 +51,8 @@ class AgentNodeConfig:
     budget: what the robot may send per second, descriptors before geometry
         (automerge_core.link.budget); no budget by default.
     auth: signing of the descriptors (secure profile, automerge_core.link.auth).
+    wire: the encoding of descriptors and geometry on the wire (automerge_core.link.wire;
+        compact by default, the server reads every encoding).
     """
 
     agent_id: str = ""
@@ -63,6 +66,7 @@ class AgentNodeConfig:
     outbox: OutboxConfig = field(default_factory=OutboxConfig)
     budget: BudgetConfig = field(default_factory=BudgetConfig)
     auth: SigningConfig = field(default_factory=SigningConfig)
+    wire: WireConfig = field(default_factory=WireConfig)
 
     def validate(self) -> None:
         if self.points_queue_depth < 1 or self.imu_queue_depth < 1:
@@ -74,6 +78,7 @@ class AgentNodeConfig:
         self.sync.validate()
         self.outbox.validate()
         self.budget.validate()
+        self.wire.validate()
 
 
 @dataclass

@@ -16,7 +16,8 @@ Publishes   <ns>/odom (nav_msgs/Odometry), /automerge/descriptors (SubmapDescrip
 The node is an adapter: scans and IMU samples go through
 automerge_core.link.sync.SensorSync (the stamp order `automerge merge` uses, so
 the keyframes equal the offline ones), then automerge_core.agent.AgentPipeline;
-what is sent, acknowledged and re-sent is automerge_core.link.outbox.Outbox.
+what is sent, acknowledged and re-sent is automerge_core.link.outbox.Outbox; descriptors
+and geometry go out in the wire encoding of ``wire.*`` (automerge_core.link.wire).
 Parameters: automerge_core.node_config.AgentNodeConfig (this node's own) and
 automerge_core.agent.AgentConfig (the pipeline's), both in config/agent.yaml.
 """
@@ -37,7 +38,6 @@ from nav_msgs.msg import Odometry, Path
 import rclpy
 from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
-from rclpy.serialization import serialize_message
 from sensor_msgs.msg import Imu, PointCloud2
 from tf2_msgs.msg import TFMessage  # ROS's, or msgs/tf2_msgs where the install has none
 
@@ -48,6 +48,7 @@ from automerge_core.link.budget import DESCRIPTOR, GEOMETRY, SendBudget
 from automerge_core.link.outbox import Outbox
 from automerge_core.link.segment_ids import check_agent_id
 from automerge_core.link.sync import SensorSync
+from automerge_core.link.wire import GEOMETRY_ENCODINGS
 from automerge_core.node_config import AgentNodeConfig
 from automerge_core.types import Keyframe, Scan
 from automerge_msgs.msg import (
@@ -64,11 +65,12 @@ from automerge_ros.conversions import (
     T_to_transform,
     cloud_to_scan,
     descriptor_fields,
+    geometry_to_msg,
     imu_to_sample,
     keyframe_to_msg,
     ns_to_stamp,
-    points_to_cloud,
     pose_to_T,
+    serialized_size,
 )
 from automerge_ros.params import declare_config, reject_unknown_parameters
 from automerge_ros.runtime import run_node
@@ -154,6 +156,7 @@ class AgentNode(Node):
 
         self.corrections: dict[str, tuple[int, str, np.ndarray]] = {}  # segment -> (revision, map frame, T)
         self.rejected: dict[str, int] = {}
+        self.geometry_as_pointcloud2 = 0  # requested sub-maps the compact encoding could not hold
         self._last_warn: dict[str, float] = {}
         self._last_scan_wall: float | None = None
         self._lag_s = 0.0
@@ -279,14 +282,14 @@ class AgentNode(Node):
 
     def _publish_descriptor(self, kf: Keyframe) -> None:
         """Queue a keyframe's descriptor for the server (published when the budget allows)."""
-        msg = keyframe_to_msg(kf, self.agent_id, self.odom_frame)
+        msg = keyframe_to_msg(kf, self.agent_id, self.odom_frame, self.params.wire.descriptor_encoding)
         if self.key is not None:
             msg.hmac = list(descriptor_tag(self.key, **descriptor_fields(msg)))
         now = time.monotonic()
         # the re-send clock starts when it is queued: a keyframe waiting for the budget is not
         # due again (and a copy queued twice is dropped by the budget)
         self.outbox.mark_sent(kf, now)
-        self.budget.offer(DESCRIPTOR, (kf.segment_id, kf.index), (kf, msg), len(serialize_message(msg)), now)
+        self.budget.offer(DESCRIPTOR, (kf.segment_id, kf.index), (kf, msg), serialized_size(msg), now)
         self._release()
 
     @_exclusive
@@ -368,13 +371,14 @@ class AgentNode(Node):
                 continue
             kf = self.outbox.find(msg.segment_id, int(index))
             stamp_ns = kf.stamp_ns if kf else 0
-            out = KeyframeGeometry()
-            out.header.stamp = ns_to_stamp(stamp_ns)
-            out.header.frame_id = self.sensor_frame
-            out.agent_id, out.segment_id, out.keyframe_index = self.agent_id, msg.segment_id, int(index)
-            out.points = points_to_cloud(points, self.sensor_frame, stamp_ns)
-            self.budget.offer(GEOMETRY, (msg.segment_id, int(index)), out, len(serialize_message(out)),
-                              time.monotonic())
+            out = geometry_to_msg(points, self.agent_id, msg.segment_id, int(index), stamp_ns, self.sensor_frame,
+                                  self.params.wire)
+            if out.encoding != GEOMETRY_ENCODINGS[self.params.wire.geometry_encoding]:  # too wide for int16
+                self.geometry_as_pointcloud2 += 1
+                self._warn("geometry_as_pointcloud2", f"sub-map {msg.segment_id}:{index} does not fit "
+                           f"{self.params.wire.geometry_encoding} at {self.params.wire.geometry_resolution_m} m: "
+                           f"sent as PointCloud2 ({self.geometry_as_pointcloud2} so far)")
+            self.budget.offer(GEOMETRY, (msg.segment_id, int(index)), out, serialized_size(out), time.monotonic())
         self._release()
 
     @_exclusive
@@ -432,6 +436,7 @@ class AgentNode(Node):
         counters: dict[str, object] = dict(self.pipeline.stats)
         counters.update({f"node_{k}": v for k, v in self.rejected.items()})
         counters["keyframes_sent"] = self.outbox.sent()
+        counters["geometry_sent_as_pointcloud2"] = self.geometry_as_pointcloud2
         counters["keyframes_unacked"] = self.outbox.unacked()
         counters.update({f"link_{k}": v for k, v in self.outbox.counters.items()})
         since_ack = self.outbox.since_ack_s(now)
