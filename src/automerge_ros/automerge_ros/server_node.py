@@ -85,6 +85,8 @@ class ServerNode(Node):
         self.map_frame_prefix = p.map_frame_prefix
         self.server = MergeServer(self.config, store_path=self.store_path)
         self._views: list[MergeView] = []  # the MCAP file's and the live view's, each on its own context
+        self._live_view: MergeView | None = None
+        self._live_view_ns = 0  # when the live view last got a snapshot [ns, node clock]
         self._view_s: deque[float] = deque(maxlen=10_000)  # durations of the Foxglove snapshots [s]
         self._sinks: list = []
         if p.record_mcap or p.view.enabled:
@@ -102,6 +104,11 @@ class ServerNode(Node):
                 self._sinks.append(live)
                 self._views.append(view)
                 self.get_logger().info(f"Foxglove live view on ws://{p.view.host}:{live.port}")
+                # A client that connects (or subscribes to a new cluster's map) after the merge
+                # settled would see nothing until the next change: the live view repeats the
+                # latest snapshot while nothing changes (not the MCAP file: it keeps each once).
+                self._live_view = view
+                self.create_timer(max(2.0, p.view.map_period_s), self._refresh_live_view)
         auth = self.config.auth
         self.keys = load_keys(auth.keys_file) if auth.require_hmac else None
 
@@ -252,11 +259,19 @@ class ServerNode(Node):
             self._publish_status(r)
             if self._views:  # after the corrections: the robots never wait for the view
                 t1 = time.perf_counter()
+                now_ns = self.get_clock().now().nanoseconds
                 for view in self._views:
-                    view.snapshot(r, self.server.geometry, self.get_clock().now().nanoseconds)
+                    view.snapshot(r, self.server.geometry, now_ns)
+                self._live_view_ns = now_ns
                 self._view_s.append(time.perf_counter() - t1)
         self._request_geometry()  # after the update: it names what is needed (also right after a restart)
         self._publish_acks()  # every tick, also unchanged: an agent re-sends only against a fresh ack
+
+    def _refresh_live_view(self) -> None:
+        now_ns = self.get_clock().now().nanoseconds
+        if self._live_view is not None and self.result is not None and (now_ns - self._live_view_ns) * 1e-9 >= 2.0:
+            self._live_view.snapshot(self.result, self.server.geometry, now_ns)
+            self._live_view_ns = now_ns
 
     def _note_overlaps(self, r: MergeResult) -> None:
         """When each overlap was first hypothesised and first accepted (wall s), and with how
