@@ -36,6 +36,7 @@
       ransac_seed: 0
       min_inliers: 4
       min_overlap_m: 20.0
+      directions_in_parallel: true
     registration:
       planar: true
       collinear_ratio: 0.05

@@ -8,8 +8,8 @@ import json
 import numpy as np
 import pytest
 
-from automerge_core.server.lcd import (LcdConfig, OverlapHypothesis, PairMatcher, edge_consistency, kmeans_1d,
-                                ransac_edge_consistency, sequence_costs)
+from automerge_core.server.lcd import (LcdConfig, OverlapHypothesis, PairMatcher, argmin_rows, edge_consistency,
+                                kmeans_1d, ransac_edge_consistency, sequence_costs)
 
 from automerge_core.testing.server_synth import scenario
 
@@ -99,3 +99,78 @@ def test_ransac_keeps_the_rigid_set_and_drops_outliers():
     assert C[0, 1] and C.diagonal().all()
     members = ransac_edge_consistency(P, Q, cfg)
     assert set(members.tolist()) == set(range(40)) - set(outliers.tolist())
+
+
+def _unit_rows(rng, n, dim):
+    d = rng.normal(size=(n, dim)).astype(np.float32)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _planted_pair(seed: int, na: int = 330, nb: int = 290, dim: int = 325):
+    """Random unit descriptors (the BEV spectrum's default dimension) with planted
+    overlaps: B[30:110] re-drives A[40:120] (noisy), B[250:190:-1] drives A[200:260]
+    backwards, and exact copies that tie: A[150:160] = A[140:150] = B[120:130] and
+    B[140:150] = B[120:130] (equal costs in two rows / two columns). Positions on straight
+    5 m lines, so the planted stretches are edge-consistent."""
+    rng = np.random.default_rng(seed)
+    A, B = _unit_rows(rng, na, dim), _unit_rows(rng, nb, dim)
+    noisy = A[40:120] + rng.normal(0, 0.3 / np.sqrt(dim), size=(80, dim)).astype(np.float32)
+    B[30:110] = noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
+    B[250:190:-1] = A[200:260]
+    A[150:160] = A[140:150]
+    B[120:130] = A[140:150]
+    B[140:150] = B[120:130]
+    line = lambda n: np.c_[5.0 * np.arange(n), np.zeros(n), np.zeros(n)]  # noqa: E731
+    return A, B, line(na), line(nb), 5.0 * np.arange(na), 5.0 * np.arange(nb)
+
+
+def _assert_same_matching(opt: PairMatcher, ref: PairMatcher) -> None:
+    for d in ("same", "reverse"):
+        for k in ("row_val", "row_arg", "col_val", "col_arg"):
+            np.testing.assert_array_equal(getattr(opt.state[d], k), getattr(ref.state[d], k), err_msg=f"{d} {k}")
+        for got, want in zip(opt.candidates(d), ref.candidates(d)):
+            np.testing.assert_array_equal(got, want)
+    assert opt.cost_count == ref.cost_count
+    assert opt.cost_sum == pytest.approx(ref.cost_sum, rel=1e-12)
+    assert opt.cost_sq_sum == pytest.approx(ref.cost_sq_sum, rel=1e-12)
+
+
+@pytest.mark.parametrize("seed,parallel", [(0, True), (1, True), (0, False)])
+@pytest.mark.parametrize("block_cells", [8_000_000, 20_000])
+def test_matching_equals_the_straightforward_reference(seed, parallel, block_cells):
+    """The optimized sequence matching (one GEMM per block, window sums into reused
+    buffers, the directions in two threads or one, the blocked column argmin) gives every
+    bit the straightforward code gives: minima, their keyframes (ties included),
+    candidates, hypotheses; one-shot and grown, in one block per step or several."""
+    from automerge_core.testing.lcd_reference import ReferencePairMatcher
+
+    A, B, pa, pb, da, db = _planted_pair(seed)
+    for steps in ([(len(A), len(B))], [(9, 7), (120, 40), (120, 200), (250, 200), (len(A), len(B))]):
+        opt = PairMatcher("A", "B", LcdConfig(directions_in_parallel=parallel), block_cells=block_cells)
+        ref = ReferencePairMatcher("A", "B", LcdConfig(), block_cells=block_cells)
+        for na, nb in steps:
+            opt.grow(A[:na], B[:nb])
+            ref.grow(A[:na], B[:nb])
+            _assert_same_matching(opt, ref)
+        got, want = opt.hypotheses(pa, pb, da, db), ref.hypotheses(pa, pb, da, db)
+        assert [h.direction for h in want] == ["same", "reverse"]  # the planted overlaps are found
+        assert len(got) == len(want)
+        for g, w in zip(got, want):
+            assert json.dumps(g.to_record()) == json.dumps(w.to_record())
+
+
+@pytest.mark.parametrize("rows", [1, 5, 63, 64, 127, 128, 130, 200, 1000])
+def test_blocked_column_argmin_equals_numpy(rows):
+    """argmin_rows is S.argmin(axis=0) with its values, first row on ties (few distinct
+    values: ties everywhere), for block-aligned and short last blocks."""
+    rng = np.random.default_rng(rows)
+    S = rng.integers(0, 6, size=(rows, 37)).astype(np.float32)
+    arg, val = argmin_rows(S)
+    np.testing.assert_array_equal(arg, S.argmin(axis=0))
+    np.testing.assert_array_equal(val, S.min(axis=0))
+
+
+def test_reverse_windows_equal_flipped_forward_windows():
+    rng = np.random.default_rng(3)
+    D = rng.random((40, 33)).astype(np.float32)
+    np.testing.assert_array_equal(sequence_costs(D, 7, "reverse"), sequence_costs(D[:, ::-1], 7)[:, ::-1])

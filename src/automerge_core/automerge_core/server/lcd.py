@@ -36,6 +36,7 @@ large and long enough; geometry (registration) verifies it later.
 from __future__ import annotations
 
 import logging
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -43,9 +44,20 @@ import numpy as np
 from automerge_core.errors import ConfigError
 
 __all__ = ["LcdConfig", "OverlapHypothesis", "PairMatcher", "sequence_costs", "kmeans_1d",
-           "edge_consistency", "ransac_edge_consistency", "DIRECTIONS"]
+           "edge_consistency", "ransac_edge_consistency", "argmin_rows", "DIRECTIONS"]
 
 log = logging.getLogger(__name__)
+
+_POOL: ThreadPoolExecutor | None = None
+
+
+def _direction_pool() -> ThreadPoolExecutor:
+    """The one worker thread that computes a block's reverse windows beside the caller's
+    same-direction ones (LcdConfig.directions_in_parallel)."""
+    global _POOL
+    if _POOL is None:
+        _POOL = ThreadPoolExecutor(max_workers=1, thread_name_prefix="lcd-reverse")
+    return _POOL
 
 DIRECTIONS = ("same", "reverse")
 
@@ -81,6 +93,10 @@ class LcdConfig:
     ransac_seed: seed of the hypothesis sampler (deterministic results).
     min_inliers: keyframe matches needed to accept an overlap.
     min_overlap_m: path length the consensus must span in both segments.
+    directions_in_parallel: the two directions' sequence costs of each block of
+        the difference matrix are computed in two threads (numpy releases the GIL
+        in its loops, so a second core works beside the first, as BLAS does in the
+        GEMM before them); the results are the same bits either way.
     """
 
     sequence_length: int = 7
@@ -97,6 +113,7 @@ class LcdConfig:
     ransac_seed: int = 0
     min_inliers: int = 4
     min_overlap_m: float = 20.0
+    directions_in_parallel: bool = True
 
     def validate(self) -> None:
         if self.sequence_length < 1 or self.sequence_length % 2 == 0:
@@ -145,20 +162,66 @@ class OverlapHypothesis:
                    num_candidates=int(rec["num_candidates"]), **arrays)
 
 
-def sequence_costs(D_ext: np.ndarray, length: int) -> np.ndarray:
-    """Mean of ``D_ext`` along slope +1 windows of ``length`` cells.
+def sequence_costs(D_ext: np.ndarray, length: int, direction: str = "same",
+                   out: np.ndarray | None = None) -> np.ndarray:
+    """Mean of ``D_ext`` along windows of ``length`` cells on a diagonal.
 
-    D_ext is (R + length - 1, C + length - 1); the result (R, C) holds at
-    [r, c] the mean of D_ext[r + k, c + k], k = 0..length-1 (the window
-    centred on D_ext[r + h, c + h], h = length // 2).
+    D_ext is (R + length - 1, C + length - 1); the result (R, C) holds at [r, c] the
+    mean of D_ext[r + k, c + k] (direction "same", slope +1) or of
+    D_ext[r + k, c + length - 1 - k] (direction "reverse", slope -1), k = 0..length-1:
+    the window centred on D_ext[r + h, c + h], h = length // 2. The cells are added in
+    the order of k and the sum scaled by 1 / length, in D_ext's dtype (float32 for the
+    server), so the reverse windows give the same bits as the forward windows of D_ext
+    with its columns flipped. ``out``: an (R, C) array of D_ext's dtype to write into
+    (the server reuses one per block).
     """
+    if direction not in DIRECTIONS:
+        raise ValueError(f"direction must be one of {DIRECTIONS}, not {direction!r}")
     R = D_ext.shape[0] - length + 1
     C = D_ext.shape[1] - length + 1
-    out = D_ext[:R, :C].copy()
-    for k in range(1, length):
-        out += D_ext[k:k + R, k:k + C]
+    reverse = direction == "reverse"
+    if out is None:
+        out = np.empty((R, C), D_ext.dtype)
+    def window(k: int) -> np.ndarray:  # the cells of step k of every window
+        c = length - 1 - k if reverse else k
+        return D_ext[k:k + R, c:c + C]
+
+    if length == 1:
+        np.copyto(out, window(0))
+    else:
+        np.add(window(0), window(1), out=out)
+    for k in range(2, length):
+        out += window(k)
     out *= 1.0 / length
     return out
+
+
+def argmin_rows(S: np.ndarray, block: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """(row index, value) of every column's minimum of a 2-D array: ``S.argmin(axis=0)``
+    (the first row on ties) and the values there.
+
+    numpy's argmin down the columns of a C-ordered array walks every column with the
+    stride of a whole row; here every ``block`` of rows is first reduced to its
+    elementwise minimum (contiguous, vectorized), the block that holds each column's
+    minimum is found in that small array, and only that block's cells are searched.
+    """
+    R, C = S.shape
+    full = R // block
+    if full < 2:
+        arg = S.argmin(axis=0)
+        return arg, S[arg, np.arange(C)]
+    nb = full + (R > full * block)  # the last block may be short
+    bmin = np.empty((nb, C), S.dtype)
+    np.minimum.reduce(S[: full * block].reshape(full, block, C), axis=1, out=bmin[:full])
+    if nb > full:
+        np.minimum.reduce(S[full * block:], axis=0, out=bmin[full])
+    start = bmin.argmin(axis=0) * block  # (C,) first row of the first block holding the minimum
+    # a short last block repeats its last row, after the real ones: the first hit stays right
+    rows = np.minimum(start[None, :] + np.arange(block)[:, None], R - 1)
+    cols = np.arange(C)
+    sub = S[rows, cols[None, :]]  # (block, C)
+    k = sub.argmin(axis=0)
+    return start + k, sub[k, cols]
 
 
 def kmeans_1d(values: np.ndarray, k: int, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
@@ -248,15 +311,15 @@ class _DirectionState:
         self.col_arg = ext(self.col_arg, nb, -1)
 
     def merge_block(self, S: np.ndarray, r0: int, c0: int) -> None:
-        """Fold a block of sequence costs (rows r0.., cols c0..) into the minima."""
-        ra = np.argmin(S, axis=1)
+        """Fold a block of sequence costs (rows r0.., cols c0..) into the minima (on a tie
+        the earlier keyframe: the first in the block, the one held across blocks)."""
+        ra = S.argmin(axis=1)
         rv = S[np.arange(S.shape[0]), ra]
         rows = slice(r0, r0 + S.shape[0])
         better = rv < self.row_val[rows]
         self.row_val[rows] = np.where(better, rv, self.row_val[rows])
         self.row_arg[rows] = np.where(better, ra + c0, self.row_arg[rows])
-        ca = np.argmin(S, axis=0)
-        cv = S[ca, np.arange(S.shape[1])]
+        ca, cv = argmin_rows(S)
         cols = slice(c0, c0 + S.shape[1])
         better = cv < self.col_val[cols]
         self.col_val[cols] = np.where(better, cv, self.col_val[cols])
@@ -285,7 +348,15 @@ class PairMatcher:
         self.cost_count = 0
 
     def _compute(self, A: np.ndarray, B: np.ndarray, rows: tuple[int, int], cols: tuple[int, int]) -> None:
-        """Sequence costs for window centres rows x cols (both ranges valid)."""
+        """Sequence costs for window centres rows x cols (both ranges valid).
+
+        Per block of at most ``block_cells`` cells: one float32 GEMM, ``1 - G`` in place
+        (the difference matrix), then per direction (in two threads with
+        ``directions_in_parallel``) the window means into a buffer of its own, their row
+        and column minima, and the pair's cost sum and sum of squares accumulated in
+        float64 without a float64 copy. Nothing is upcast or flipped, so the time is that
+        of the GEMM plus a few passes over each block (bench/bench_association.py).
+        """
         h = self.config.sequence_length // 2
         L = self.config.sequence_length
         r_lo, r_hi = rows
@@ -293,21 +364,32 @@ class PairMatcher:
         if r_hi <= r_lo or c_hi <= c_lo:
             return
         step_c = max(256, self.block_cells // max(1, r_hi - r_lo + L))
+        Aext = A[r_lo - h:r_hi + h]
+        buffers: dict[str, np.ndarray] = {}
+        pool = _direction_pool() if self.config.directions_in_parallel else None
         for c0 in range(c_lo, c_hi, step_c):
             c1 = min(c_hi, c0 + step_c)
-            Aext = A[r_lo - h:r_hi + h]
-            Bext = B[c0 - h:c1 + h]
-            D = 1.0 - Aext @ Bext.T
-            Sf = sequence_costs(D, L)
-            self.state["same"].merge_block(Sf, r_lo, c0)
-            # reverse: S_r[i, j] = mean_k D[i+k, j-k] = forward costs of D with flipped columns
-            Sr = sequence_costs(D[:, ::-1], L)[:, ::-1]
-            self.state["reverse"].merge_block(Sr, r_lo, c0)
-            self.cost_sum += float(Sf.sum(dtype=np.float64)) + float(Sr.sum(dtype=np.float64))
-            # float64 accumulation without a float64 copy of the block (this is the hot loop)
-            self.cost_sq_sum += float(np.einsum("ij,ij->", Sf, Sf, dtype=np.float64)
-                                      + np.einsum("ij,ij->", Sr, Sr, dtype=np.float64))
-            self.cost_count += 2 * Sf.size
+            D = Aext @ B[c0 - h:c1 + h].T
+            np.subtract(1.0, D, out=D)  # float32, in place
+            shape = (r_hi - r_lo, c1 - c0)
+            for d in DIRECTIONS:
+                if d not in buffers or buffers[d].shape != shape:
+                    buffers[d] = np.empty(shape, D.dtype)
+
+            def direction(d: str, D: np.ndarray = D, c0: int = c0) -> tuple[float, float]:
+                S = sequence_costs(D, L, d, out=buffers[d])
+                self.state[d].merge_block(S, r_lo, c0)
+                return float(S.sum(dtype=np.float64)), float(np.einsum("ij,ij->", S, S, dtype=np.float64))
+
+            if pool is None:
+                sums = [direction(d) for d in DIRECTIONS]
+            else:  # numpy releases the GIL in these loops: the second core takes the reverse windows
+                later = pool.submit(direction, DIRECTIONS[1])
+                sums = [direction(DIRECTIONS[0]), later.result()]
+            for total, squares in sums:  # in the order of DIRECTIONS, whichever finished first
+                self.cost_sum += total
+                self.cost_sq_sum += squares
+            self.cost_count += 2 * shape[0] * shape[1]
 
     def grow(self, desc_a: np.ndarray, desc_b: np.ndarray) -> bool:
         """Account for new keyframes; returns True when any cell was added."""
