@@ -10,7 +10,9 @@ segments that revisit the same places. ``update()`` runs every
 keyframes held, segments, RSS, Python heap (tracemalloc, when --tracemalloc),
 store file size, last update time. At the end: the RSS slope per 1000
 keyframes after the warm-up (least squares over the samples past
-``--warmup-frac`` of the run) and a plot under bench/results/.
+``--warmup-frac`` of the run, or from ``--fit-from-keyframes`` on), the keyframes'
+own arrays per 1000 keyframes (descriptor, pose, stamp, distance, yaw hint) and the
+ratio of the two (target <= 2), and a plot under bench/results/.
 
 Agent soak (``--agent``): one bag read again and again (stamps shifted by the
 bag's span plus a gap, so every loop is a new segment) into one
@@ -137,9 +139,11 @@ def server_soak(args: argparse.Namespace) -> int:
                 if time.monotonic() >= next_sample:
                     sample()
                     next_sample = time.monotonic() + args.sample_s
-                if time.monotonic() >= deadline:
+                if time.monotonic() >= deadline or (args.max_keyframes and fed >= args.max_keyframes):
                     break
             loop += 1
+            if args.max_keyframes and fed >= args.max_keyframes:
+                break
         u0 = time.perf_counter()
         result = srv.update()
         last_update_s = time.perf_counter() - u0
@@ -147,7 +151,10 @@ def server_soak(args: argparse.Namespace) -> int:
         # what the keyframes themselves take: descriptor, pose, stamp, distance and yaw hint
         need = sum(srv.descriptors(s).nbytes + sum(a.nbytes for a in srv.keyframe_poses(s))
                    + 16 * srv.num_keyframes(s) for s in srv.segments())
-        print(f"keyframe arrays: {need / 2**20:.1f} MB ({need / max(fed - rejected, 1):.0f} B per keyframe)")
+        per_kf = need / max(fed - rejected, 1)
+        args.arrays_mb_per_1000 = per_kf * 1000 / 2**20  # in the unit of the RSS figures (MiB)
+        print(f"keyframe arrays: {need / 2**20:.1f} MB ({per_kf:.0f} B per keyframe, "
+              f"{args.arrays_mb_per_1000:.2f} MB per 1000)")
         srv.close()
     print(f"fed {fed} keyframes ({rejected} rejected) in {loop} loops, {updates + 1} updates; "
           f"{len(result.clusters)} clusters, {sum(1 for c in result.closures if c.accepted)} closures accepted")
@@ -222,12 +229,20 @@ def agent_soak(args: argparse.Namespace) -> int:
 
 def _summary(rows, xkey, xlabel, args, title, plot: Path, extra) -> int:
     n = len(rows)
-    late = [r for r in rows if r["t_s"] >= args.warmup_frac * rows[-1]["t_s"]]
+    if getattr(args, "fit_from_keyframes", 0):
+        late = [r for r in rows if r[xkey] >= args.fit_from_keyframes]
+        span = f"from {args.fit_from_keyframes} {xlabel}"
+    else:
+        late = [r for r in rows if r["t_s"] >= args.warmup_frac * rows[-1]["t_s"]]
+        span = f"{100 * args.warmup_frac:.0f} % of the run"
     xs, ys = [r[xkey] for r in late], [r["rss_mb"] for r in late]
     print(f"RSS: {rows[0]['rss_mb']:.1f} MB at start, {rows[-1]['rss_mb']:.1f} MB at the end, "
           f"peak {max(r['rss_mb'] for r in rows):.1f} MB ({n} samples)")
-    print(f"RSS slope after warm-up ({100 * args.warmup_frac:.0f} % of the run, {len(late)} samples): "
-          f"{slope_per_1000(xs, ys):+.2f} MB per 1000 {xlabel}")
+    slope = slope_per_1000(xs, ys)
+    print(f"RSS slope after warm-up ({span}, {len(late)} samples): {slope:+.2f} MB per 1000 {xlabel}")
+    if getattr(args, "arrays_mb_per_1000", None):
+        print(f"the keyframes' own arrays: {args.arrays_mb_per_1000:.2f} MB per 1000 {xlabel}; "
+              f"ratio {slope / args.arrays_mb_per_1000:.2f} (target <= 2)")
     if rows[0].get("heap_mb") is not None:
         print(f"Python heap slope after warm-up: {slope_per_1000(xs, [r['heap_mb'] for r in late]):+.2f} MB "
               f"per 1000 {xlabel}")
@@ -251,6 +266,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default 10)")
     ap.add_argument("--warmup-frac", type=float, default=0.25,
                     help="share of the run left out of the slope fit (default 0.25)")
+    ap.add_argument("--fit-from-keyframes", type=int, default=0,
+                    help="server soak: fit the slope over the samples from this many keyframes on instead "
+                         "(past the bend where the clusters start freezing, ~2,900 on tiny)")
+    ap.add_argument("--max-keyframes", type=int, default=0,
+                    help="server soak: stop after this many keyframes (or at --minutes, whichever first)")
     ap.add_argument("--no-geometry", action="store_true", help="server soak: keyframes without sub-maps")
     ap.add_argument("--max-optimized-segments", type=int, default=0,
                     help="server soak: ServerConfig.max_optimized_segments (default: the config's)")

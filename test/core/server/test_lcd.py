@@ -61,6 +61,7 @@ def test_overlap_found_in_the_right_direction(other, direction):
     assert np.median(np.linalg.norm(wa - wb, axis=1)) < 5.0
     assert np.mean(np.linalg.norm(wa - wb, axis=1) < 10.0) > 0.9
     assert h.length_m > 100.0
+    assert (h.idx_a.dtype, h.idx_b.dtype, h.costs.dtype, h.zones.dtype) == (np.int32, np.int32, np.float32, np.int16)
     back = OverlapHypothesis.from_record(json.loads(json.dumps(h.to_record())))  # as the store keeps it
     for k in ("idx_a", "idx_b", "costs", "zones"):
         np.testing.assert_array_equal(getattr(back, k), getattr(h, k), strict=True)  # dtype too

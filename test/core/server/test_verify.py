@@ -41,3 +41,18 @@ def test_a_candidate_without_verification_is_not_accepted_and_keeps_its_rough_tr
     assert not pending.accepted and pending.T_a_b is rough
     done = Candidate(h, rough, Verification(T, 0.9, 0.05, True, ""))
     assert done.accepted and done.T_a_b is done.verification.T_a_b
+
+
+def test_keyframe_set_holds_what_a_set_of_keys_holds():
+    from automerge_core.server.verify import KeyframeSet
+
+    rng = np.random.default_rng(0)
+    keys = {(f"seg{int(s)}", int(i)) for s, i in zip(rng.integers(0, 5, 400), rng.integers(0, 3000, 400))}
+    keys |= {("seg0", 0), ("seg0", 7), ("seg0", 8), ("seg9", 4095)}
+    held = KeyframeSet(sorted(keys)[:100])
+    for k in sorted(keys)[100:]:
+        held.add(k)
+    assert len(held) == len(keys)
+    probes = keys | {(f"seg{int(s)}", int(i)) for s, i in zip(rng.integers(0, 12, 3000), rng.integers(-2, 9000, 3000))}
+    assert {k for k in probes if k in held} == keys
+    assert ("seg0", 1) not in held and ("other", 0) not in held and "seg0" not in held

@@ -128,10 +128,10 @@ class LcdConfig:
 class OverlapHypothesis:
     """A sequence-matched, edge-consistent set of keyframe matches of a pair.
 
-    idx_a, idx_b: (K,) keyframe indices (sorted by idx_a); costs: (K,) their
-    sequence costs; zones: (K,) their k-means zone (0 = lowest cost); length_m: path
-    length spanned (the smaller of the two segments' spans); feature_distance: mean
-    cost of the matches.
+    idx_a, idx_b: (K,) int32 keyframe indices (sorted by idx_a); costs: (K,) float32
+    their sequence costs; zones: (K,) int16 their k-means zone (0 = lowest cost);
+    length_m: path length spanned (the smaller of the two segments' spans);
+    feature_distance: mean cost of the matches (in float64).
     """
 
     seg_a: str
@@ -461,8 +461,11 @@ class PairMatcher:
             length = float(min(np.ptp(dist_a[ia]), np.ptp(dist_b[ib])))
             if length < cfg.min_overlap_m:
                 continue
-            out.append(OverlapHypothesis(self.seg_a, self.seg_b, direction, ia, ib, cost,
-                                         length, float(cost.mean()), n_cand, zone))
+            # held compactly (13 instead of 32 bytes a match; the server holds every pair's):
+            # the costs are float32 sums, so float32 keeps them exactly
+            out.append(OverlapHypothesis(self.seg_a, self.seg_b, direction, ia.astype(np.int32),
+                                         ib.astype(np.int32), cost.astype(np.float32), length,
+                                         float(cost.mean()), n_cand, zone.astype(np.int16)))
         return out
 
     def difference_matrix(self, desc_a: np.ndarray, desc_b: np.ndarray) -> np.ndarray:

@@ -17,8 +17,9 @@ the per-segment cap and says which ones to forget.
 
 from __future__ import annotations
 
+import hashlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -31,7 +32,41 @@ from automerge_core.server.registration import (RegistrationConfig, Registration
 from automerge_core.server.segments import SegmentArrays
 from automerge_core.server.store import KeyframeStore
 
-__all__ = ["Candidate", "Verification", "Verifier", "verify_heaviest", "release_key"]
+__all__ = ["Candidate", "Verification", "Verifier", "KeyframeSet", "verify_heaviest", "release_key"]
+
+
+class KeyframeSet:
+    """A set of keyframe keys (segment_id, index) held as one bit per index of each segment.
+
+    The server notes every keyframe whose sub-map is in its store: as a Python set of
+    tuples that is about 170 bytes per keyframe (tuple, index, segment-id string, table
+    slot), more than a tenth of what the keyframe's own arrays take; here it is an
+    eighth of a byte, plus one bytearray per segment (doubled as it grows).
+    """
+
+    def __init__(self, keys: Iterable[tuple[str, int]] = ()) -> None:
+        self._bits: dict[str, bytearray] = {}
+        for key in keys:
+            self.add(key)
+
+    def add(self, key: tuple[str, int]) -> None:
+        seg, i = key[0], int(key[1])
+        if i < 0:
+            raise ValueError(f"keyframe index {i} < 0")
+        bits = self._bits.setdefault(seg, bytearray())
+        if (i >> 3) >= len(bits):
+            bits.extend(bytes(max((i >> 3) + 1 - len(bits), len(bits))))
+        bits[i >> 3] |= 1 << (i & 7)
+
+    def __contains__(self, key: object) -> bool:
+        if not isinstance(key, tuple) or len(key) != 2:
+            return False
+        bits = self._bits.get(key[0])
+        i = int(key[1])
+        return bits is not None and 0 <= i and (i >> 3) < len(bits) and bool(bits[i >> 3] >> (i & 7) & 1)
+
+    def __len__(self) -> int:
+        return sum(bin(b).count("1") for bits in self._bits.values() for b in bits)
 
 
 def release_key(h: OverlapHypothesis) -> tuple:
@@ -123,7 +158,7 @@ class Verifier:
         # keyframe counts and the matches): a settled pair is not tested again every update
         self._distinct_now: dict[tuple, Distinctiveness] = {}
         self._distinct_before: dict[tuple, Distinctiveness] = {}
-        self.geometry: set[tuple[str, int]] = store.geometry_keys()
+        self.geometry = KeyframeSet(store.geometry_keys())  # sub-maps in the store
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
         self.needed: set[tuple[str, int]] = set()
 
@@ -134,7 +169,7 @@ class Verifier:
 
     def needed_geometry(self) -> list[tuple[str, int]]:
         """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for (sorted)."""
-        return sorted(self.needed - self.geometry - self.unavailable)
+        return sorted(k for k in self.needed if k not in self.geometry and k not in self.unavailable)
 
     def mark_unavailable(self, key: tuple[str, int]) -> None:
         self.unavailable.add(key)
@@ -153,7 +188,11 @@ class Verifier:
         def spacing_m(s: SegmentArrays) -> float:
             return float(s.dist[s.n - 1] - s.dist[0]) / max(s.n - 1, 1)
 
-        key = (h.seg_a, h.seg_b, h.direction, A.n, B.n, h.idx_a.tobytes(), h.idx_b.tobytes())
+        # the matches by a 16-byte digest, not their bytes: the verdicts of two rounds of
+        # every hypothesis are held, and their matches would be a second copy of them
+        digest = hashlib.blake2b(h.idx_a.tobytes(), digest_size=16)
+        digest.update(h.idx_b.tobytes())
+        key = (h.seg_a, h.seg_b, h.direction, A.n, B.n, len(h.idx_a), digest.digest())
         res = self._distinct_now.get(key) or self._distinct_before.get(key)
         if res is None:
             res = distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
