@@ -3,10 +3,11 @@
 Synthetic descriptors (random unit vectors, with the new segment re-driving
 a stretch of one reference segment), random-walk keyframe positions every 5 m.
 The reference is split into segments of ``--segment-keyframes`` (48 x 500 =
-24,000 = 120 km at 5 m); the timed call is ``MergeServer.update()`` right
-after the new segment arrived: difference-matrix blocks, sequence matching in
-both directions, zones and RANSAC for every (new, reference) pair. Sub-map
-registration is not included (the hypotheses wait for geometry).
+24,000 = 120 km at 5 m); the timed call is ``MergeServer.update()`` right after
+the new segment arrived (the reference associated and settled by two updates
+before): difference-matrix blocks, sequence matching in both directions, zones
+and RANSAC for every (new, reference) pair. Sub-map registration is not included
+(the hypotheses wait for geometry).
 
     python bench/bench_association.py [--out bench/results] [--dim D] [--sizes 24000]
 
@@ -64,7 +65,9 @@ def run(ref_keyframes: int, new_keyframes: int, seg_kf: int, dim: int, seed: int
         ref_desc.append(desc)
         for kf in _segment(f"ref{s:03d}", path, desc, rng):
             srv.add_keyframe(kf)
-    srv.update()  # the reference is already associated
+    srv.update()  # the reference is associated,
+    srv.update()  # then settled (its pairs' matchers dropped), as the node's timer leaves it long before
+    # 2,000 new keyframes have arrived: the timed update is the new segment's association alone
     # the new segment re-drives 300 keyframes of ref000 (noisy descriptors), the rest is new
     path = random_walk(rng, new_keyframes, start_xy=(0, 0), heading_rad=0.0)
     desc = _unit(rng, new_keyframes, dim)
