@@ -182,6 +182,7 @@ def sequence_costs(D_ext: np.ndarray, length: int, direction: str = "same",
     reverse = direction == "reverse"
     if out is None:
         out = np.empty((R, C), D_ext.dtype)
+
     def window(k: int) -> np.ndarray:  # the cells of step k of every window
         c = length - 1 - k if reverse else k
         return D_ext[k:k + R, c:c + C]
