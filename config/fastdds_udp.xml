@@ -3,9 +3,11 @@
      Use it on every robot and on the server when they are separate computers:
        export FASTRTPS_DEFAULT_PROFILES_FILE=$PWD/config/fastdds_udp.xml
      On one host use config/fastdds_large_data.xml (shared memory) instead.
-     Larger socket buffers keep a burst of sub-maps (a few hundred kB each, sent as
-     64 kB UDP fragments) from overflowing the kernel's default 212 kB receive buffer;
-     reliable QoS would re-send what overflows, but only after a heartbeat period.
+     Larger socket buffers keep a burst of sub-maps (a verification's dozen, 25 kB each
+     compressed, 100 kB as PointCloud2, in 64 kB UDP fragments) from overflowing the
+     kernel's default 212 kB receive buffer; reliable QoS would re-send what overflows,
+     but only after a heartbeat period. The kernel caps the buffers at
+     net.core.rmem_max / wmem_max: raise those to 4 MB as well.
      Discovery is what the environment says: multicast by default; with
        ROS_DISCOVERY_SERVER=<server address>:11811
      every participant is a client of a Fast DDS discovery server (see the README,
