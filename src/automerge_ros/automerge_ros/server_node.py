@@ -225,9 +225,7 @@ class ServerNode(Node):
         keep = set(needed)
         self._requested = {k: t for k, t in self._requested.items() if k in keep}
         wanted: dict[str, list[int]] = {}
-        outstanding: dict[str, int] = {}
-        for segment, _ in self._requested:
-            outstanding[_agent_of(segment)] = outstanding.get(_agent_of(segment), 0) + 1
+        outstanding = self._outstanding_by_agent()
         for segment, index in needed:
             asked = self._requested.get((segment, index))
             agent = _agent_of(segment)
@@ -296,14 +294,19 @@ class ServerNode(Node):
             out["view_snapshots"] = summary(self._view_s)  # the Foxglove snapshots after each update
         return out
 
+    def _outstanding_by_agent(self) -> dict[str, int]:
+        """Sub-maps asked of each robot and not yet received."""
+        out: dict[str, int] = {}
+        for segment, _ in self._requested:
+            out[_agent_of(segment)] = out.get(_agent_of(segment), 0) + 1
+        return out
+
     def _publish_diagnostics(self) -> None:
         """Per robot, for an operator on any host: bytes per second received (last 10 s) and in
         all, keyframes held, sub-maps asked and not yet in, seconds since it was last heard."""
         now = time.monotonic()
         agents = sorted(set(self._rates) | {_agent_of(s) for s in self.server.known_segments()})
-        asked: dict[str, int] = {}
-        for segment, _ in self._requested:
-            asked[_agent_of(segment)] = asked.get(_agent_of(segment), 0) + 1
+        asked = self._outstanding_by_agent()
         held: dict[str, int] = {}
         for segment in self.server.known_segments():
             held[_agent_of(segment)] = held.get(_agent_of(segment), 0) + int(self.server.num_keyframes(segment))
