@@ -7,7 +7,8 @@ For every run: clusters (and whether they are the expected ones), wrong merges, 
 keyframe ATE per cluster (this project's, and evo's `evo_ape -a` on the same poses: one
 rigid alignment per cluster), the agents' live global_pose ATE, scans processed without
 their IMU samples, time to merge per robot, and the largest difference between a live
-keyframe pose and the offline one (odometry frame: the agents' own output). The offline
+keyframe pose and the offline one (odometry frame: the agents' own output) and between a
+live merged pose and the offline one (the map frame: the server's output). The offline
 run uses the demo's agent settings (config/agent.yaml, one KISS-ICP thread per agent).
 Writes WORK/live_vs_offline.json.
 """
@@ -60,24 +61,6 @@ def evo_cluster_ate(run_dir: Path, gt, clusters: list[list[str]]) -> dict[str, f
     return out
 
 
-def max_keyframe_difference_m(live: Path, offline: Path) -> float:
-    """Largest distance between a live keyframe's odometry pose and the offline one (same
-    segment, same stamp); inf when the keyframes differ in number or stamps."""
-    from automerge_core.io.tum import read_tum
-
-    worst = 0.0
-    for path in sorted((offline / "odometry").glob("*.tum")):
-        other = live / "odometry" / path.name
-        if not other.is_file():
-            return float("inf")
-        s_off, T_off = read_tum(path)
-        s_live, T_live = read_tum(other)
-        if len(s_off) != len(s_live) or np.any(s_off != s_live):
-            return float("inf")
-        worst = max(worst, float(np.max(np.linalg.norm(T_off[:, :3, 3] - T_live[:, :3, 3], axis=1))))
-    return worst
-
-
 def summarize(name: str, run_dir: Path, gt, offline_dir: Path | None) -> dict:
     report = json.loads((run_dir / "report.json").read_text())
     ev = report.get("evaluation", {})
@@ -95,7 +78,10 @@ def summarize(name: str, run_dir: Path, gt, offline_dir: Path | None) -> dict:
         "failures": ev.get("failures"),
     }
     if offline_dir is not None:
-        row["max_keyframe_difference_m"] = max_keyframe_difference_m(run_dir, offline_dir)
+        from automerge_core.eval.metrics import max_tum_difference_m
+
+        row["max_keyframe_difference_m"] = max_tum_difference_m(run_dir, offline_dir, "odometry")
+        row["max_merged_difference_m"] = max_tum_difference_m(run_dir, offline_dir, "trajectories")
     return row
 
 
@@ -137,17 +123,19 @@ def main() -> int:
     (args.work / "live_vs_offline.json").write_text(json.dumps(rows, indent=2) + "\n")
     print(f"\n{args.preset} seed {args.seed}: live (automerge demo) beside offline (automerge merge)")
     print("| run | clusters as expected | wrong merges | merged ATE m (ours / evo) | live global_pose ATE m |"
-          " scans without IMU | time to merge s | max keyframe diff to offline m | exit |")
-    print("|---|---|---|---|---|---|---|---|---|")
+          " scans without IMU | time to merge s | max keyframe diff to offline m |"
+          " max merged pose diff to offline m | exit |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ate = ", ".join(f"{r['ate_m'][k]} / {r['evo_ate_m'].get(k)}" for k in r["ate_m"])
         live = ", ".join(str(v) for v in r["live_global_pose_ate_m"].values())
         wrong = ", ".join(f"{w['segment']} {w['error_m']:.1f} m" for w in r["wrong_merges"] or []) or "none"
         imu = sum((r["scans_without_imu"] or {}).values()) if r["scans_without_imu"] is not None else "-"
         ttm = ", ".join(f"{a} {v}" for a, v in (r["time_to_merge_s"] or {}).items()) or "-"
-        diff = r.get("max_keyframe_difference_m", "-")
+        diff, merged = r.get("max_keyframe_difference_m", "-"), r.get("max_merged_difference_m", "-")
         print(f"| {r['run']} | {r['clusters_match']} | {wrong} | {ate} | {live or '-'} | {imu} | {ttm} |"
-              f" {diff if isinstance(diff, str) else f'{diff:.4f}'} | {r.get('demo_exit_status', '-')} |")
+              f" {diff if isinstance(diff, str) else f'{diff:.4f}'} |"
+              f" {merged if isinstance(merged, str) else f'{merged:.4f}'} | {r.get('demo_exit_status', '-')} |")
     return 0
 
 

@@ -9,6 +9,7 @@
     store_path: ""                    # SQLite keyframe store; empty: in memory (a restart loses all)
     out_dir: results/server           # where /automerge/save_results writes by default
     update_period_s: 1.0              # server updates (corrections, status, acks) [s]
+    update_verify_budget_s: 1.0       # sub-map ICP per update [s]; the rest at the next tick (0: no limit)
     geometry_request_timeout_s: 5.0   # an unanswered geometry request is sent again [s]
     geometry_max_outstanding: 16      # sub-maps asked of one robot and not yet in; more wait, by gain (0: no limit)
     diagnostics_period_s: 2.0         # /automerge/diagnostics: per robot bytes/s received, ... [s]; 0: never

@@ -11,7 +11,8 @@ from automerge_core.agent.pipeline import AgentConfig
 from automerge_core.config import flatten, read_parameter_file, to_dict
 from automerge_core.errors import ConfigError
 from automerge_core.node_config import AgentNodeConfig, ServerNodeConfig, load_node_parameters
-from automerge_core.offline.merge import load_merge_config
+from automerge_core.link.wire import WireConfig
+from automerge_core.offline.merge import load_merge_config, load_wire_config
 from automerge_core.server.merge_server import ServerConfig
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -62,3 +63,15 @@ def test_the_shipped_files_load_offline() -> None:
     assert agent == AgentConfig() and server == ServerConfig()
     agent, server = load_merge_config(ROOT / "config" / "server.yaml")
     assert server == ServerConfig()
+
+
+def test_merge_takes_the_agents_wire_encoding(tmp_path: Path) -> None:
+    """`automerge merge --config` encodes keyframes as the agents of that file would send them."""
+    assert load_wire_config(None) == WireConfig() == load_wire_config(ROOT / "config" / "agent.yaml")
+    f = tmp_path / "wire.yaml"
+    f.write_text("automerge_agent:\n  ros__parameters:\n    wire.descriptor_encoding: float16\n"
+                 "    wire.geometry_resolution_m: 0.02\n")
+    assert load_wire_config(f) == WireConfig(descriptor_encoding="float16", geometry_resolution_m=0.02)
+    f.write_text("automerge_agent:\n  ros__parameters:\n    wire.descriptor_encoding: int4\n")
+    with pytest.raises(ConfigError, match="descriptor_encoding"):
+        load_wire_config(f)

@@ -17,11 +17,11 @@ import json
 import subprocess
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 pytest.importorskip("rclpy")
 
+from automerge_core.eval.metrics import max_tum_difference_m  # noqa: E402
 from automerge_core.io.tum import read_tum  # noqa: E402
 from ros import netns  # noqa: E402
 
@@ -105,10 +105,12 @@ def test_tiny_demo_across_network_namespaces_equals_one_host(discovery, tiny_dat
     off_files = sorted(p.name for p in (offline_tiny / "odometry").glob("*.tum"))
     assert sorted(p.name for p in (out / "odometry").glob("*.tum")) == off_files
     for name in off_files:
-        s_off, T_off = read_tum(offline_tiny / "odometry" / name)
-        s_live, T_live = read_tum(out / "odometry" / name)
-        assert len(s_live) == len(s_off) > 10 and np.array_equal(s_live, s_off), name
-        assert float(np.max(np.linalg.norm(T_live[:, :3, 3] - T_off[:, :3, 3], axis=1))) <= 0.01, name
+        s_off, _ = read_tum(offline_tiny / "odometry" / name)
+        assert len(s_off) > 10, name
+    assert max_tum_difference_m(out, offline_tiny, "odometry") <= 0.01
+    # and the merged poses: offline merges what the wire delivered (int8 descriptors, 1 cm
+    # sub-maps), so the live server's map is the offline one, not millimetres beside it
+    assert max_tum_difference_m(out, offline_tiny, "trajectories") <= 1e-3
     # the data crossed the switch: at least every descriptor's float32 values reached the server host
     n_keyframes = sum(live["keyframes"].values())
     assert rx_server > n_keyframes * 4 * 64, (rx_server, n_keyframes)

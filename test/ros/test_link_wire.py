@@ -108,3 +108,32 @@ def test_compact_geometry_decodes_to_the_same_points_and_malformed_is_rejected()
     wide = np.array([[-400.0, 0.0, 0.0], [400.0, 1.0, 0.0]], np.float32)  # beyond int16 at 1 cm
     fallback = geometry_to_msg(wide, "robot1", "robot1", 4, 10**9, "robot1/lidar", WireConfig())
     assert fallback.encoding == 0 and np.array_equal(msg_to_geometry(fallback), wide)
+
+
+@pytest.mark.parametrize("descriptor_encoding,geometry_encoding",
+                         [("int8", "int16_zstd"), ("float16", "int16_zstd"), ("float32", "pointcloud2")])
+def test_offline_merge_feeds_the_server_what_the_wire_delivers(descriptor_encoding, geometry_encoding):
+    """automerge_core.link.wire.as_received (what `automerge merge` gives its server) equals,
+    bit for bit, what a live server decodes from the messages of an agent with that wire config."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from automerge_core.link.wire import WireConfig, as_received
+    from automerge_msgs.msg import KeyframeGeometry, SubmapDescriptor
+    from automerge_ros.conversions import geometry_to_msg, msg_to_geometry
+
+    wire = WireConfig(descriptor_encoding=descriptor_encoding, geometry_encoding=geometry_encoding)
+    rng = np.random.default_rng(5)
+    pts = np.c_[rng.uniform(-50, 50, (3000, 2)), rng.uniform(-2, 12, 3000)].astype(np.float32)
+    kf = _unit_kf(seed=2)
+    kf.submap = pts[np.lexsort(np.floor(pts).T[::-1])]
+    offline = as_received(kf, wire)
+    msg = keyframe_to_msg(kf, "robot1", "robot1/odom", wire.descriptor_encoding)
+    live = msg_to_keyframe(deserialize_message(serialize_message(msg), SubmapDescriptor))
+    geometry = geometry_to_msg(kf.submap, "robot1", kf.segment_id, kf.index, kf.stamp_ns, "robot1/lidar", wire)
+    live_points = msg_to_geometry(deserialize_message(serialize_message(geometry), KeyframeGeometry))
+    assert offline.descriptor.dtype == live.descriptor.dtype == np.float32
+    assert np.array_equal(offline.descriptor, live.descriptor)
+    assert offline.submap is not None and np.array_equal(offline.submap, live_points)
+    changed = not np.array_equal(offline.descriptor, kf.descriptor)
+    assert changed == (descriptor_encoding != "float32")  # the encoding is applied, not skipped
+    assert kf.submap is not offline.submap and np.array_equal(kf.submap, pts[np.lexsort(np.floor(pts).T[::-1])])

@@ -12,6 +12,8 @@ import pytest
 
 rclpy = pytest.importorskip("rclpy")
 
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+
 from automerge_core.geometry import make_T  # noqa: E402
 from automerge_core.types import Keyframe  # noqa: E402
 from automerge_core.link.auth import descriptor_tag, write_keys  # noqa: E402
@@ -47,6 +49,8 @@ def test_server_node_rejects_bad_descriptors(ros_domain, repo_root, tmp_path) ->
     node.create_subscription(MergeStatus, "/automerge/status", status.append, qos.STATUS)
     acks: list[DescriptorAck] = []
     node.create_subscription(DescriptorAck, "/robot1/automerge/acks", acks.append, qos.CORRECTIONS)
+    diagnostics: list[DiagnosticArray] = []
+    node.create_subscription(DiagnosticArray, "/automerge/diagnostics", diagnostics.append, 10)
     pub = node.create_publisher(SubmapDescriptor, "/automerge/descriptors", qos.DESCRIPTORS)
     good = [keyframe_to_msg(_kf("robot1", i), "robot1", "robot1/odom") for i in range(10)]
     bad = []
@@ -70,6 +74,7 @@ def test_server_node_rejects_bad_descriptors(ros_domain, repo_root, tmp_path) ->
                        and status[-1].messages_rejected >= len(bad)
                        # the ack of the same update may arrive after its status
                        and acks and list(acks[-1].contiguous_until) == list(status[-1].segment_keyframes))
+        _publish_until(node, pub, [], lambda: any(int(_values(d, "").get("updates", 0)) for d in diagnostics))
         assert server.poll() is None, server.stdout.read()
     finally:
         node.destroy_node()
@@ -82,6 +87,17 @@ def test_server_node_rejects_bad_descriptors(ros_domain, repo_root, tmp_path) ->
     ack = acks[-1]
     assert ack.agent_id == "robot1" and list(ack.segment_ids) == ["robot1"]
     assert list(ack.contiguous_until) == [10] and list(ack.first_stamp_ns) == [_kf("robot1", 0).stamp_ns]
+    # the operator's view: the robot's row, and the server's own one with its update times and budget
+    last = diagnostics[-1]
+    assert _values(last, "robot1")["keyframes_held"] == "10"
+    updates = _values(last, "")
+    assert int(updates["updates"]) >= 1 and float(updates["p95_update_s"]) >= 0.0
+    assert updates["verifications_deferred"] == "0" and updates["verify_budget_s"] == "1.0"
+
+
+def _values(diag: DiagnosticArray, hardware_id: str) -> dict[str, str]:
+    """The key/values of the status of ``hardware_id`` in a DiagnosticArray ({} when absent)."""
+    return next(({kv.key: kv.value for kv in st.values} for st in diag.status if st.hardware_id == hardware_id), {})
 
 
 def _signed(kf: Keyframe, agent: str, key: bytes | None) -> SubmapDescriptor:

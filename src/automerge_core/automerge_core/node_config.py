@@ -91,6 +91,13 @@ class ServerNodeConfig:
     update_period_s: period [s] of the server's updates (corrections, status, acks); an
         update also runs as soon as the sub-maps it asked for are in. A robot waits for its
         first correction through about one period after its keyframes arrive.
+    update_verify_budget_s: wall time [s] an update may spend registering sub-maps (sub-map
+        ICP, automerge_core.server.verify; 0: no limit). Where many overlaps grow at once
+        (a city's worth of robots), verifying them all in one update held every robot's
+        correction back for tens of seconds; past the budget the rest is deferred to the
+        next update, which runs at the next tick, and the corrections of what is verified
+        go out meanwhile. /automerge/save_results and the final result have no budget, so
+        they equal a one-shot `automerge merge`.
     geometry_request_timeout_s: a geometry request unanswered this long [s] is sent again.
     geometry_max_outstanding: at most this many sub-maps asked of one robot and not yet
         received; the rest wait, asked in the order of their expected gain as answers come
@@ -108,6 +115,7 @@ class ServerNodeConfig:
     store_path: str = ""
     out_dir: str = "results/server"
     update_period_s: float = 1.0
+    update_verify_budget_s: float = 1.0
     geometry_request_timeout_s: float = 5.0
     geometry_max_outstanding: int = 16
     diagnostics_period_s: float = 2.0
@@ -119,6 +127,8 @@ class ServerNodeConfig:
     def validate(self) -> None:
         if self.update_period_s <= 0 or self.geometry_request_timeout_s <= 0 or self.map_period_s < 0:
             raise ConfigError("update_period_s > 0, geometry_request_timeout_s > 0 and map_period_s >= 0 required")
+        if self.update_verify_budget_s < 0:
+            raise ConfigError("update_verify_budget_s >= 0 required (0: no limit)")
         if self.geometry_max_outstanding < 0 or self.diagnostics_period_s < 0:
             raise ConfigError("geometry_max_outstanding >= 0 and diagnostics_period_s >= 0 required")
         self.view.validate()

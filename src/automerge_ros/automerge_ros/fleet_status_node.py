@@ -61,6 +61,8 @@ class FleetStatus(Node):
 
     def _on_server(self, msg: DiagnosticArray) -> None:
         for st in msg.status:
+            if not st.hardware_id:  # the server's own row (its updates), not a robot's
+                continue
             self.server[st.hardware_id] = {kv.key: kv.value for kv in st.values}
             self._subscribe(f"/{st.hardware_id}/automerge/diagnostics")
 

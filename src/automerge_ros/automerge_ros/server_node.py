@@ -250,8 +250,9 @@ class ServerNode(Node):
         if self._dirty:
             self._dirty = False
             t0 = time.perf_counter()
-            self.result = r = self.server.update()
+            self.result = r = self.server.update(self.params.update_verify_budget_s)
             self._update_s.append(time.perf_counter() - t0)
+            self._dirty = self._dirty or r.verifications_deferred > 0  # the deferred rest at the next tick
             self._note_overlaps(r)
             self._publish_corrections(r)
             self._publish_status(r)
@@ -329,7 +330,26 @@ class ServerNode(Node):
             status.message = "asked for sub-maps, not heard" if waiting else "ok"
             status.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())]
             diag.status.append(status)
+        diag.status.append(self._update_status())
         self.pub_diag.publish(diag)
+
+    def _update_status(self) -> DiagnosticStatus:
+        """The server's own row (no hardware id): how long its updates take (the last, and the
+        95th percentile of the last 100) and what the last deferred to the next (its
+        registration budget, update_verify_budget_s)."""
+        status = DiagnosticStatus(name="automerge_server/updates", hardware_id="")
+        recent = list(self._update_s)[-100:]
+        r = self.result
+        values = {"updates": len(self._update_s),
+                  "last_update_s": f"{recent[-1]:.3f}" if recent else "none",
+                  "p95_update_s": f"{np.percentile(recent, 95):.3f}" if recent else "none",
+                  "verifications_deferred": r.verifications_deferred if r is not None else 0,
+                  "last_icp_s": f"{r.timings_s.get('icp', 0.0):.3f}" if r is not None else "none",
+                  "verify_budget_s": self.params.update_verify_budget_s}
+        status.level = DiagnosticStatus.OK
+        status.message = "verifications deferred to the next update" if values["verifications_deferred"] else "ok"
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in sorted(values.items())]
+        return status
 
     def _publish_acks(self) -> None:
         by_agent: dict[str, list[str]] = {}

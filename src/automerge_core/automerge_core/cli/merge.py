@@ -25,7 +25,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", type=Path, default=None,
                         help="YAML with 'agent' and/or 'server' sections (AgentConfig / ServerConfig keys), "
                              "or the ROS parameter files' layout (/**/automerge_agent:, /**/automerge_server:); "
-                             "default: built-in defaults (= config/agent.yaml, config/server.yaml)")
+                             "default: built-in defaults (= config/agent.yaml, config/server.yaml). The "
+                             "agent section's wire.* encodes descriptors and sub-maps as live agents send "
+                             "them, so the server merges what a live server would receive")
     parser.add_argument("--points-topic", default=None,
                         help="PointCloud2 topic to use when a bag has several (default: the only one)")
     parser.add_argument("--imu-topic", default=None,
@@ -38,7 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from automerge_core.offline.merge import MergeJob, load_merge_config
+    from automerge_core.offline.merge import MergeJob, load_merge_config, load_wire_config
 
     for bag in args.bags:
         if not bag.is_dir():
@@ -48,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("two bags have the same directory name; segment names must be unique")
     agent_config, server_config = load_merge_config(args.config)
     job = MergeJob(agent_config, server_config, points_topic=args.points_topic,
-                   imu_topic=args.imu_topic, jobs=args.jobs)
+                   imu_topic=args.imu_topic, jobs=args.jobs, wire=load_wire_config(args.config))
     args.out.mkdir(parents=True, exist_ok=True)
     outputs = job.run(args.bags, ground_truth=args.ground_truth, record=args.out / "results.mcap")
     job.write(outputs, args.out, plots=not args.no_plots)

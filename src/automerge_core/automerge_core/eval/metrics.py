@@ -9,6 +9,7 @@ of a cluster is T_world_map = T_world_odom[anchor].
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from pathlib import Path
 
 import numpy as np
 
@@ -129,3 +130,26 @@ def wrong_merges_from_poses(clusters: list[list[str]], poses_map: Mapping[str, n
             if err > tolerance_m:
                 bad.append({"cluster": c, "segment": s, "anchor": members[0], "error_m": err})
     return bad
+
+
+def max_tum_difference_m(run_a: Path | str, run_b: Path | str, folder: str = "trajectories") -> float:
+    """Largest distance [m] between the poses of two runs' ``folder/*.tum`` (the outputs'
+    ``trajectories``: merged keyframe poses in their cluster's map; ``odometry``: the
+    agents' own), pose by pose; inf when the runs differ in files, keyframe counts or stamps.
+    Live against offline on the same bags: 0 where the live server merged exactly what
+    `automerge merge` merges."""
+    from automerge_core.io.tum import read_tum
+
+    a, b = Path(run_a) / folder, Path(run_b) / folder
+    names = sorted(p.name for p in a.glob("*.tum"))
+    if not names or names != sorted(p.name for p in b.glob("*.tum")):
+        return float("inf")
+    worst = 0.0
+    for name in names:
+        s_a, T_a = read_tum(a / name)
+        s_b, T_b = read_tum(b / name)
+        if len(s_a) != len(s_b) or np.any(s_a != s_b):
+            return float("inf")
+        if len(s_a):
+            worst = max(worst, float(np.max(np.linalg.norm(T_a[:, :3, 3] - T_b[:, :3, 3], axis=1))))
+    return worst

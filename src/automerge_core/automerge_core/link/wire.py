@@ -54,13 +54,14 @@ from __future__ import annotations
 
 import math
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import zstandard
 
 from automerge_core.errors import ConfigError
 from automerge_core.link.validate import KeyframeLimits, Rejection
+from automerge_core.types import Keyframe
 
 __all__ = [
     "WireConfig",
@@ -78,6 +79,9 @@ __all__ = [
     "decode_geometry",
     "pack_geometry",
     "unpack_geometry",
+    "received_descriptor",
+    "received_geometry",
+    "as_received",
 ]
 
 DESCRIPTOR_FLOAT32 = 0
@@ -327,3 +331,30 @@ def unpack_geometry(encoding: int, cloud_points: int, payload: bytes | bytearray
     if cloud_points:
         raise Rejection("bad_payload", f"a compact geometry with {cloud_points} PointCloud2 points as well")
     return decode_geometry(payload, limits)
+
+
+# -- what the server receives ---------------------------------------------------
+
+
+def received_descriptor(descriptor: np.ndarray, config: WireConfig) -> np.ndarray:
+    """The (dim,) float32 descriptor a server decodes from an agent that sends ``descriptor``
+    under ``config``: the same vector for float32, the quantized one otherwise."""
+    code, values, payload = encode_descriptor(descriptor, config.descriptor_encoding)
+    return decode_descriptor(code, values, payload, int(np.asarray(descriptor).size))
+
+
+def received_geometry(points: np.ndarray, config: WireConfig) -> np.ndarray:
+    """The (N, 3) float32 sub-map [m, keyframe frame] a server decodes from an agent that
+    sends ``points`` under ``config`` (the float32 points where they go as PointCloud2)."""
+    pts = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    code, payload = pack_geometry(pts, config)
+    decoded = unpack_geometry(code, 0, payload)
+    return pts if decoded is None else decoded
+
+
+def as_received(keyframe: Keyframe, config: WireConfig) -> Keyframe:
+    """``keyframe`` as the server holds it once it crossed the wire under ``config``: its
+    descriptor and sub-map through the encoding and back. An offline merge feeds the
+    server these, so that it merges exactly what a live server is sent."""
+    submap = None if keyframe.submap is None else received_geometry(keyframe.submap, config)
+    return replace(keyframe, descriptor=received_descriptor(keyframe.descriptor, config), submap=submap)

@@ -7,5 +7,5 @@ node would request over the network is answered from the keyframes in memory
 
 from automerge_core._lazy import lazy_exports
 
-__all__ = ["MergeJob", "build_outputs", "cluster_map", "load_merge_config", "serve_offline"]
+__all__ = ["MergeJob", "build_outputs", "cluster_map", "load_merge_config", "load_wire_config", "serve_offline"]
 __getattr__ = lazy_exports(__name__, {name: "merge" for name in __all__})

@@ -24,9 +24,11 @@ from automerge_core.geometry import inv_T, transform_points
 from automerge_core.server.graph import factor_rows
 from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
 from automerge_core.agent.submap import voxel_downsample
+from automerge_core.link.wire import WireConfig, as_received
+from automerge_core.node_config import AgentNodeConfig, ServerNodeConfig
 from automerge_core.types import Keyframe
 
-__all__ = ["MergeJob", "build_outputs", "cluster_map", "load_merge_config", "serve_offline"]
+__all__ = ["MergeJob", "build_outputs", "cluster_map", "load_merge_config", "load_wire_config", "serve_offline"]
 
 log = logging.getLogger(__name__)
 
@@ -36,12 +38,24 @@ def load_merge_config(path: str | Path | None) -> tuple[AgentConfig, ServerConfi
     ``automerge_agent``/``automerge_server`` (config/agent.yaml, config/server.yaml, or
     both in one file), or plain sections ``agent``/``server``. A node's own parameters
     (queues, periods, files: automerge_core.node_config) are accepted and checked as the
-    node would check them, then left aside: an offline merge has no use for them."""
+    node would check them, then left aside (the agent's ``wire.*``: :func:`load_wire_config`)."""
+    agent, server = _load_configs(path)
+    return agent[0], server[0]
+
+
+def load_wire_config(path: str | Path | None) -> WireConfig:
+    """The agent's wire encoding (``wire.*`` of its section in ``path``; the default
+    without one): what a live server would receive, which an offline merge reproduces."""
+    return _load_configs(path)[0][1].wire
+
+
+def _load_configs(path: str | Path | None) -> tuple[tuple[AgentConfig, AgentNodeConfig],
+                                                   tuple[ServerConfig, ServerNodeConfig]]:
+    """(core, node) configs of the agent and the server sections of ``path``."""
     from automerge_core.config import read_parameter_file, split_parameters
-    from automerge_core.node_config import AgentNodeConfig, ServerNodeConfig
 
     if path is None:
-        return AgentConfig(), ServerConfig()
+        return (AgentConfig(), AgentNodeConfig()), (ServerConfig(), ServerNodeConfig())
     sections = read_parameter_file(path)
     unknown = set(sections) - {"agent", "server", "automerge_agent", "automerge_server"}
     if unknown:
@@ -51,8 +65,7 @@ def load_merge_config(path: str | Path | None) -> tuple[AgentConfig, ServerConfi
     def configs(names: tuple[str, str], core_cls: type, node_cls: type) -> Any:
         params = next((sections[n] for n in names if n in sections), {})
         core, node = split_parameters(params, core_cls, node_cls, where=f"{path}: {names[1]}")
-        from_dict(node_cls, node)  # checked like the node checks it
-        return from_dict(core_cls, core)
+        return from_dict(core_cls, core), from_dict(node_cls, node)  # the node's checked like the node checks it
 
     return (configs(("agent", "automerge_agent"), AgentConfig, AgentNodeConfig),
             configs(("server", "automerge_server"), ServerConfig, ServerNodeConfig))
@@ -168,12 +181,23 @@ class _Recording:
 
 
 class MergeJob:
-    """`automerge merge` as a function: bags in, MergeOutputs out."""
+    """`automerge merge` as a function: bags in, MergeOutputs out.
+
+    wire: the agents' wire encoding (automerge_core.link.wire; default: what an agent
+        sends by default). The server merges the keyframes as a live server receives them,
+        their descriptors and sub-maps encoded and decoded, so that offline and live merge
+        the same numbers (with int8 descriptors and 1 cm geometry the merged poses move by
+        millimetres otherwise). ``WireConfig(descriptor_encoding="float32",
+        geometry_encoding="pointcloud2")`` merges the agents' float32 output unchanged.
+    """
 
     def __init__(self, agent_config: AgentConfig | None = None, server_config: ServerConfig | None = None, *,
-                 points_topic: str | None = None, imu_topic: str | None = None, jobs: int = 1) -> None:
+                 points_topic: str | None = None, imu_topic: str | None = None, jobs: int = 1,
+                 wire: WireConfig | None = None) -> None:
         self.agent_config = agent_config or AgentConfig()
         self.server_config = server_config or ServerConfig()
+        self.wire = wire or WireConfig()
+        self.wire.validate()
         self.points_topic, self.imu_topic, self.jobs = points_topic, imu_topic, max(1, int(jobs))
         self._gt_in_map: dict[str, np.ndarray] | None = None
 
@@ -206,6 +230,7 @@ class MergeJob:
         (automerge_core.view.foxglove)."""
         t0 = time.perf_counter()
         keyframes, per_bag = self.run_agents(bags)
+        keyframes = [as_received(kf, self.wire) for kf in keyframes]
         t_agents = time.perf_counter() - t0
         log.info("agents: %d keyframes from %d bags in %.1f s", len(keyframes), len(bags), t_agents)
         t1 = time.perf_counter()

@@ -26,6 +26,7 @@ Event = Callable[[str, int, bool], None]
 
 def serve(server: MergeServer, keyframes: Iterable[Keyframe], geometry: Geometry | None, *,
           update_every: int = 0, update_after_rejected: bool = True, max_rounds: int = 10,
+          verify_budget_s: float = 0.0,
           on_event: Event | None = None, on_result: Callable[[MergeResult], None] | None = None) -> MergeResult:
     """Feed ``keyframes`` to ``server`` in order and return the result once no geometry is
     needed (or after ``max_rounds`` more updates).
@@ -39,10 +40,13 @@ def serve(server: MergeServer, keyframes: Iterable[Keyframe], geometry: Geometry
     on_event: called with ("kf", k, accepted) after the k-th keyframe, ("update", k,
         False) before its scheduled update and ("updated", k, False) after the answers.
     on_result: called with the result of every update (a recording of the merge as it grew).
+    verify_budget_s: the registration budget of the scheduled updates (MergeServer.update;
+        0: none), as a live server node runs them; the updates after the last keyframe have
+        none, so the result is that of a one-shot merge.
     """
 
-    def update() -> MergeResult:
-        result = server.update()
+    def update(budget_s: float = 0.0) -> MergeResult:
+        result = server.update(budget_s)
         if on_result is not None:
             on_result(result)
         return result
@@ -60,7 +64,7 @@ def serve(server: MergeServer, keyframes: Iterable[Keyframe], geometry: Geometry
         if update_every and k % update_every == update_every - 1 and (accepted or update_after_rejected):
             if on_event is not None:
                 on_event("update", k, False)
-            update()
+            update(verify_budget_s)
             answer()
             if on_event is not None:
                 on_event("updated", k, False)

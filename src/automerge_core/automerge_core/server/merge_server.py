@@ -18,7 +18,9 @@ module, and only recomputes what changed:
 2. verify hypotheses (:mod:`automerge_core.server.verify`): an overlap whose alignment
    is not clearly better than the same pair shifted along its path is held as ambiguous
    (:mod:`automerge_core.server.distinct`: look-alike streets); the registrations whose
-   geometry just arrived, heaviest first (cached, also on disk);
+   geometry just arrived, heaviest first (cached, also on disk), within the update's
+   registration budget (``update(verify_budget_s)``: a live server's corrections do not
+   wait for every sub-map ICP; the rest goes to the next update);
 3. consistency rounds (:mod:`automerge_core.server.consistency`): weights, segment
    links (the pieces of one recording stay in one cluster, joined by a weak factor), clusters,
    pose graphs (:mod:`automerge_core.server.graph`, iSAM2, incremental while a
@@ -37,6 +39,7 @@ order, so the final clusters do not depend on the arrival order.
 from __future__ import annotations
 
 import logging
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -172,6 +175,22 @@ class ServerConfig:
             raise ConfigError("max_verified_overlaps_per_segment >= 0 required (0: verify all)")
         if self.max_optimized_segments < 1:
             raise ConfigError("max_optimized_segments >= 1 required")
+
+
+class _StepClock:
+    """Wall time [s] per named step, summed over the step's laps."""
+
+    def __init__(self) -> None:
+        self.t0 = self.last = time.perf_counter()
+        self.laps: dict[str, float] = {}
+
+    def lap(self, step: str) -> None:
+        now = time.perf_counter()
+        self.laps[step] = self.laps.get(step, 0.0) + now - self.last
+        self.last = now
+
+    def total(self) -> float:
+        return self.last - self.t0
 
 
 class MergeServer:
@@ -331,25 +350,46 @@ class MergeServer:
         return True
 
     # -- update -----------------------------------------------------------------------------
-    def update(self) -> MergeResult:
-        """Recompute what changed and return the current clusters and corrections."""
+    def update(self, verify_budget_s: float = 0.0) -> MergeResult:
+        """Recompute what changed and return the current clusters and corrections.
+
+        verify_budget_s: wall time [s] this update may spend on sub-map registration (0: no
+            limit, the one-shot merge). Past it, the remaining hypotheses that need a
+            registration are deferred to the next update (``result.verifications_deferred``,
+            :meth:`automerge_core.server.verify.Verifier.begin_update`): the corrections of
+            what is verified go out without waiting for the rest. The verdicts depend on the
+            hypotheses alone and are cached, so once an update defers nothing its result is
+            that of an unlimited one (nothing is forgotten while something is deferred).
+        """
+        if verify_budget_s < 0:
+            raise ValueError(f"verify_budget_s must be >= 0, not {verify_budget_s}")
+        clock = _StepClock()
         self._revision += 1
         self.store.set_meta("revision", self._revision)
+        self.verifier.begin_update(verify_budget_s)
         segs = self._active()
         self._match_new_keyframes(segs)
+        clock.lap("match")
         self.verifier.released = set()
         candidates = self._verify_hypotheses()
+        clock.lap("verify")
         consensus = self._consistency_rounds(segs, candidates)
+        clock.lap("consistency")
         released = self._released_by_loop(candidates, consensus)
         if released:  # verify them (their sub-maps, ICP) and settle the clusters again
             self.verifier.released = released
             candidates = self._verify_hypotheses()
+            clock.lap("verify")
             consensus = self._consistency_rounds(segs, candidates)
+            clock.lap("consistency")
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
         self.store.replace_ledger([ledger_record(o) for o in result.overlaps], consensus.weights)
         release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
+        clock.lap("result")
+        result.verifications_deferred = self.verifier.deferred
+        result.timings_s = {**clock.laps, "icp": self.verifier.icp_s, "total": clock.total()}
         return result
 
     def _released_by_loop(self, candidates: list[Candidate], consensus: Consensus) -> set[tuple]:
@@ -433,7 +473,7 @@ class MergeServer:
         candidates, forget = verify_heaviest(
             hyps, [overlap_weight(h.length_m, h.feature_distance, ccfg) for h in hyps], self.verifier.verify,
             lambda h: (h.seg_a, h.seg_b) not in self._matchers, self.config.max_verified_overlaps_per_segment)
-        if forget:
+        if forget and not self.verifier.deferred:  # a deferred verdict could have kept them
             self._forget([hyps[k] for k in forget])
         return candidates
 

@@ -97,6 +97,11 @@ class MergeResult:
     needed_geometry: sub-maps the server waits for.
     links: the segment links held (pieces of one recording across an odometry
         restart): {"from", "to", "sigma_m", "accepted", "reason"} each.
+    timings_s: wall time of the update's steps [s]: "match", "verify" (of which "icp":
+        the sub-map registrations), "consistency", "result", "total". Kept out of
+        ``stats``, which depends on the keyframes only.
+    verifications_deferred: hypotheses whose registration this update's budget left to
+        the next (MergeServer.update's verify_budget_s; 0 when it had none).
     """
 
     revision: int
@@ -112,6 +117,8 @@ class MergeResult:
     needed_geometry: list[tuple[str, int]]
     matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)
     links: list[dict] = field(default_factory=list)
+    timings_s: dict[str, float] = field(default_factory=dict, compare=False)
+    verifications_deferred: int = 0
     _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
 
     @property

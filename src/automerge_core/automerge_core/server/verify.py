@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, replace
 
@@ -166,6 +167,19 @@ class Verifier:
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
         # sub-maps the verifications of this round wait for -> the expected gain of fetching it
         self.needed: dict[tuple[str, int], float] = {}
+        # this update's registration budget and spending (begin_update)
+        self.budget_s = 0.0
+        self.icp_s = 0.0
+        self.deferred = 0
+
+    def begin_update(self, budget_s: float = 0.0) -> None:
+        """A new update, which may spend ``budget_s`` [s] of wall time registering sub-maps
+        (0: no limit). Once it is spent, every further hypothesis that would need a
+        registration is deferred (:attr:`deferred` counts them): it stands as if its
+        geometry were still on the way (the overlap as last verified, or unverified), and
+        a later update registers it. A registration under way is finished, so each update
+        registers at least one hypothesis: the deferred work always ends."""
+        self.budget_s, self.icp_s, self.deferred = float(budget_s), 0.0, 0
 
     def start(self) -> None:
         """A new round of verification: what is needed is noted afresh."""
@@ -252,6 +266,10 @@ class Verifier:
             return self._interim(h) or Candidate(h, T_rough, None)
         usable = [(i, j) for i, j in pairs
                   if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
+        if usable and self.budget_s > 0 and self.icp_s >= self.budget_s:
+            self.deferred += 1
+            return self._interim(h) or Candidate(h, T_rough, None)
+        t0 = time.perf_counter()
         if not usable:
             res = RegistrationResult(T_rough, T_rough, 0.0, float("inf"), False,
                                      "no sub-map geometry available", [])
@@ -260,6 +278,7 @@ class Verifier:
             res = refine_overlap(T_rough, usable, A.T[: A.n], B.T[: B.n],
                                  lambda i, j, T0, again: self._register_pair(h.seg_a, i, h.seg_b, j, T0, again),
                                  centre_b, rcfg)
+        self.icp_s += time.perf_counter() - t0
         verification = Verification.of(res)
         self.store.put_registration(key, verification.to_dict())
         if not self.keep_geometry:

@@ -1,0 +1,85 @@
+"""The registration budget of an update (MergeServer.update(verify_budget_s)): a live
+server's update registers sub-maps only until its budget is spent, defers the rest to the
+next update, and once nothing is deferred its result is the one-shot merge's."""
+
+from __future__ import annotations
+
+import dataclasses
+import random
+
+import numpy as np
+import pytest
+
+from automerge_core.server.loop import serve
+from automerge_core.server.merge_server import MergeServer, ServerConfig
+from automerge_core.testing.server_synth import scenario
+
+
+def _stream(segs, seed: int = 3) -> list:
+    """The agents' keyframes interleaved at random (each agent's in order), sub-maps stripped."""
+    rng = random.Random(seed)
+    queues = {n: list(s.keyframes) for n, s in segs.items()}
+    out = []
+    while any(queues.values()):
+        n = rng.choice(sorted(k for k, q in queues.items() if q))
+        out.append(dataclasses.replace(queues[n].pop(0), submap=None))
+    return out
+
+
+def _summary(r) -> dict:
+    return {"clusters": r.clusters,
+            "closures": sorted((c.seg_a, c.idx_a, c.seg_b, c.idx_b) for c in r.closures if c.accepted),
+            "overlaps": sorted((o.seg_a, o.seg_b, o.direction, o.num_matches, o.status) for o in r.overlaps)}
+
+
+def test_a_spent_budget_defers_registrations_and_the_settled_result_is_the_one_shot_merge() -> None:
+    segs = scenario()
+    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
+    stream = _stream(segs)
+
+    one_shot = MergeServer(ServerConfig())
+    reference = serve(one_shot, stream, lambda s, i: submaps[(s, i)])
+    assert reference.verifications_deferred == 0 and len(reference.clusters) == 2  # A, B, C merged; D alone
+
+    live = MergeServer(ServerConfig())
+    for kf in stream:
+        live.add_keyframe(kf)
+    first = live.update(1e-9)  # no geometry yet: nothing to register, every sub-map asked for
+    assert first.verifications_deferred == 0 and first.timings_s["icp"] == 0.0 and first.needed_geometry
+    for seg, idx in first.needed_geometry:
+        live.add_geometry(seg, idx, submaps[(seg, idx)])
+    # a budget smaller than any registration: each update registers one hypothesis and defers the rest
+    results = [live.update(1e-9)]
+    while results[-1].verifications_deferred and len(results) < 50:
+        results.append(live.update(1e-9))
+    deferred = [r.verifications_deferred for r in results]
+    assert deferred[0] >= 2 and deferred[-1] == 0, deferred
+    assert deferred == list(range(deferred[0], -1, -1)), deferred  # exactly one registration per update
+    assert all(r.timings_s["icp"] > 0 for r in results)  # the one it started, it finished
+    assert all(set(r.timings_s) >= {"match", "verify", "icp", "consistency", "result", "total"} for r in results)
+    assert len(results[0].clusters) > len(reference.clusters)  # the corrections went out before all was verified
+    settled = results[-1]
+    assert _summary(settled) == _summary(reference)
+    for seg, T in reference.T_map_odom.items():
+        np.testing.assert_allclose(settled.T_map_odom[seg], T, atol=1e-6, err_msg=seg)
+    # a live stream (scheduled updates with the budget) ends in the same merge
+    again = MergeServer(ServerConfig())
+    streamed = serve(again, stream, lambda s, i: submaps[(s, i)], update_every=15, verify_budget_s=1e-9)
+    assert _summary(streamed) == _summary(reference)
+    for server in (one_shot, live, again):
+        server.close()
+
+
+def test_a_budget_of_zero_is_no_limit_and_a_negative_one_is_refused() -> None:
+    segs = scenario()
+    srv = MergeServer(ServerConfig())
+    for kf in (kf for s in segs.values() for kf in s.keyframes):
+        srv.add_keyframe(dataclasses.replace(kf, submap=None))
+    srv.update(0.0)
+    for seg, idx in srv.needed_geometry():
+        srv.add_geometry(seg, idx, segs[seg].keyframes[idx].submap)
+    r = srv.update(0.0)
+    assert r.verifications_deferred == 0 and len(r.clusters) == 2
+    with pytest.raises(ValueError, match="verify_budget_s"):
+        srv.update(-1.0)
+    srv.close()
