@@ -113,6 +113,32 @@ def test_alignment_profile_is_the_mean_distance_of_the_shifted_matches():
     assert shifts_half.min() == -15 and shifts_half.max() == 15  # half of them may leave
 
 
+def _profile_cell_by_cell(rows, other, idx_other, min_shared_fraction):
+    """alignment_profile as first written: every cell M[m, idx[m] + k] gathered one by one."""
+    K, n = len(rows), len(other)
+    M = 1.0 - np.asarray(rows, np.float32) @ np.asarray(other, np.float32).T
+    shifts = np.arange(-int(idx_other.max()), n - int(idx_other.min()))
+    cols = idx_other[:, None] + shifts[None, :]
+    inside = (cols >= 0) & (cols < n)
+    vals = np.where(inside, M[np.arange(K)[:, None], np.clip(cols, 0, n - 1)], 0.0)
+    count = inside.sum(axis=0)
+    keep = count >= max(1, int(np.ceil(min_shared_fraction * K)))
+    return shifts[keep], vals.sum(axis=0, dtype=np.float64)[keep] / count[keep]
+
+
+@pytest.mark.parametrize("n,K,repeats", [(400, 400, True), (400, 60, False), (37, 37, True), (5, 1, False)])
+def test_alignment_profile_equals_the_cell_by_cell_sums(n, K, repeats):
+    rng = np.random.default_rng(n + K)
+    X = np.cumsum(rng.normal(size=(n, 64)), axis=0)  # a street's correlated descriptors
+    X = (X / np.linalg.norm(X, axis=1, keepdims=True)).astype(np.float32)
+    idx = np.sort(rng.choice(n, K, replace=repeats))  # a keyframe matched twice, or once each
+    rows = X[rng.integers(0, n, K)]
+    for fraction in (0.5, 1.0):
+        shifts, cost = alignment_profile(rows, X, idx, fraction)
+        ref_shifts, ref_cost = _profile_cell_by_cell(rows, X, idx, fraction)
+        assert np.array_equal(shifts, ref_shifts) and np.array_equal(cost, ref_cost)
+
+
 @pytest.mark.parametrize("field,value", [("min_margin", 0.0), ("min_margin", 1.0), ("min_shared_fraction", 0.0),
                                          ("exclusion_widths", 0.5)])
 def test_bad_distinct_config_fails_naming_the_field(field, value):

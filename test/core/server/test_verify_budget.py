@@ -44,19 +44,23 @@ def test_a_spent_budget_defers_registrations_and_the_settled_result_is_the_one_s
     live = MergeServer(ServerConfig())
     for kf in stream:
         live.add_keyframe(kf)
-    first = live.update(1e-9)  # no geometry yet: nothing to register, every sub-map asked for
+    tested = live.update(1e-9)  # one distinctiveness test, the others deferred
+    assert tested.verifications_deferred >= 2 and tested.timings_s["icp"] == 0.0
+    first = live.update()  # no limit: every test, but no geometry yet: every sub-map asked for
     assert first.verifications_deferred == 0 and first.timings_s["icp"] == 0.0 and first.needed_geometry
     for seg, idx in first.needed_geometry:
         live.add_geometry(seg, idx, submaps[(seg, idx)])
-    # a budget smaller than any registration: each update registers one hypothesis and defers the rest
+    # a budget smaller than any registration: each update registers one hypothesis, defers the rest
     results = [live.update(1e-9)]
-    while results[-1].verifications_deferred and len(results) < 50:
+    while results[-1].verifications_deferred and len(results) < 100:
         results.append(live.update(1e-9))
     deferred = [r.verifications_deferred for r in results]
     assert deferred[0] >= 2 and deferred[-1] == 0, deferred
     assert deferred == list(range(deferred[0], -1, -1)), deferred  # exactly one registration per update
     assert all(r.timings_s["icp"] > 0 for r in results)  # the one it started, it finished
-    assert all(set(r.timings_s) >= {"match", "verify", "icp", "consistency", "result", "total"} for r in results)
+    assert all(r.timings_s["distinct"] == 0.0 for r in results)  # the tests' verdicts were kept
+    assert all(set(r.timings_s) >= {"match", "verify", "distinct", "icp", "consistency", "result", "total"}
+               for r in results)
     assert len(results[0].clusters) > len(reference.clusters)  # the corrections went out before all was verified
     settled = results[-1]
     assert _summary(settled) == _summary(reference)

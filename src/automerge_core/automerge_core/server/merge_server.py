@@ -389,7 +389,8 @@ class MergeServer:
         release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
         clock.lap("result")
         result.verifications_deferred = self.verifier.deferred
-        result.timings_s = {**clock.laps, "icp": self.verifier.icp_s, "total": clock.total()}
+        result.timings_s = {**clock.laps, "distinct": self.verifier.distinct_s, "icp": self.verifier.icp_s,
+                            "total": clock.total()}
         return result
 
     def _released_by_loop(self, candidates: list[Candidate], consensus: Consensus) -> set[tuple]:

@@ -97,8 +97,9 @@ class MergeResult:
     needed_geometry: sub-maps the server waits for.
     links: the segment links held (pieces of one recording across an odometry
         restart): {"from", "to", "sigma_m", "accepted", "reason"} each.
-    timings_s: wall time of the update's steps [s]: "match", "verify" (of which "icp":
-        the sub-map registrations), "consistency", "result", "total". Kept out of
+    timings_s: wall time of the update's steps [s]: "match", "verify" (of which
+        "distinct": the distinctiveness tests, and "icp": the sub-map registrations),
+        "consistency", "result", "total". Kept out of
         ``stats``, which depends on the keyframes only.
     verifications_deferred: hypotheses whose registration this update's budget left to
         the next (MergeServer.update's verify_budget_s; 0 when it had none).

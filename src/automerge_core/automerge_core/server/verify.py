@@ -167,19 +167,41 @@ class Verifier:
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
         # sub-maps the verifications of this round wait for -> the expected gain of fetching it
         self.needed: dict[tuple[str, int], float] = {}
-        # this update's registration budget and spending (begin_update)
+        # this update's verification budget and spending (begin_update)
         self.budget_s = 0.0
-        self.icp_s = 0.0
+        self.icp_s = 0.0  # wall time of sub-map registration [s]
+        self.distinct_s = 0.0  # of distinctiveness tests [s]
         self.deferred = 0
 
     def begin_update(self, budget_s: float = 0.0) -> None:
-        """A new update, which may spend ``budget_s`` [s] of wall time registering sub-maps
-        (0: no limit). Once it is spent, every further hypothesis that would need a
-        registration is deferred (:attr:`deferred` counts them): it stands as if its
-        geometry were still on the way (the overlap as last verified, or unverified), and
-        a later update registers it. A registration under way is finished, so each update
-        registers at least one hypothesis: the deferred work always ends."""
-        self.budget_s, self.icp_s, self.deferred = float(budget_s), 0.0, 0
+        """A new update, which may spend ``budget_s`` [s] of wall time verifying (the
+        distinctiveness tests and the sub-map registrations that are not cached; 0: no
+        limit). Past half of it, a hypothesis that only refines an accepted overlap (one
+        with a stand-in, :meth:`_interim`) is deferred; past all of it, every hypothesis
+        that needs work (:attr:`deferred` counts them). A deferred one stands as if its
+        geometry were still on the way (the overlap as last verified, or unverified), and a
+        later update verifies it. A test or registration under way is finished, so each
+        update does at least one: the deferred work always ends. Overlaps that could join
+        two maps get the second half of the budget to themselves, so the growth of overlaps
+        already accepted, which recurs at every update while robots drive along each other,
+        cannot starve them."""
+        self.budget_s, self.icp_s, self.distinct_s, self.deferred = float(budget_s), 0.0, 0.0, 0
+
+    @property
+    def spent_s(self) -> float:
+        """This update's verification time so far [s]."""
+        return self.icp_s + self.distinct_s
+
+    def _deferred(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate | None:
+        """The stand-in of ``h`` when the budget defers its next step (a test or a
+        registration not cached), else None (go on)."""
+        if self.budget_s <= 0 or self.spent_s < 0.5 * self.budget_s:
+            return None
+        interim = self._interim(h)
+        if interim is None and self.spent_s < self.budget_s:
+            return None
+        self.deferred += 1
+        return interim or Candidate(h, T_rough, None)
 
     def start(self) -> None:
         """A new round of verification: what is needed is noted afresh."""
@@ -220,17 +242,28 @@ class Verifier:
         def spacing_m(s: SegmentArrays) -> float:
             return float(s.dist[s.n - 1] - s.dist[0]) / max(s.n - 1, 1)
 
-        # the matches by a 16-byte digest, not their bytes: the verdicts of two rounds of
-        # every hypothesis are held, and their matches would be a second copy of them
-        digest = hashlib.blake2b(h.idx_a.tobytes(), digest_size=16)
-        digest.update(h.idx_b.tobytes())
-        key = (h.seg_a, h.seg_b, h.direction, A.n, B.n, len(h.idx_a), digest.digest())
+        key = self._distinct_key(h)
         res = self._distinct_now.get(key) or self._distinct_before.get(key)
         if res is None:
+            t0 = time.perf_counter()
             res = distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
                                   self.distinct_config, (h.seg_a, h.seg_b))
+            self.distinct_s += time.perf_counter() - t0
         self._distinct_now[key] = res
         return res
+
+    def _distinct_key(self, h: OverlapHypothesis) -> tuple:
+        """What a distinctiveness verdict depends on: the pair's keyframe counts and the
+        matches (by a 16-byte digest, not their bytes: the verdicts of two rounds of every
+        hypothesis are held, and their matches would be a second copy of them)."""
+        digest = hashlib.blake2b(h.idx_a.tobytes(), digest_size=16)
+        digest.update(h.idx_b.tobytes())
+        return (h.seg_a, h.seg_b, h.direction, self.segments[h.seg_a].n, self.segments[h.seg_b].n,
+                len(h.idx_a), digest.digest())
+
+    def _distinct_known(self, h: OverlapHypothesis) -> bool:
+        key = self._distinct_key(h)
+        return key in self._distinct_now or key in self._distinct_before
 
     def verify(self, h: OverlapHypothesis) -> Candidate:
         """The hypothesis with its (cached) verification, or none while geometry is missing
@@ -238,6 +271,10 @@ class Verifier:
         A, B = self.segments[h.seg_a], self.segments[h.seg_b]
         rcfg = self.config
         T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, rcfg)
+        if self.distinct_config.enabled and not self._distinct_known(h):
+            stand_in = self._deferred(h, T_rough)
+            if stand_in is not None:
+                return stand_in
         distinct = self.distinct(h)
         if distinct is not None and distinct.ambiguous and release_key(h) in self.released:
             distinct = replace(distinct, ambiguous=False,
@@ -266,9 +303,9 @@ class Verifier:
             return self._interim(h) or Candidate(h, T_rough, None)
         usable = [(i, j) for i, j in pairs
                   if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
-        if usable and self.budget_s > 0 and self.icp_s >= self.budget_s:
-            self.deferred += 1
-            return self._interim(h) or Candidate(h, T_rough, None)
+        stand_in = self._deferred(h, T_rough) if usable else None
+        if stand_in is not None:
+            return stand_in
         t0 = time.perf_counter()
         if not usable:
             res = RegistrationResult(T_rough, T_rough, 0.0, float("inf"), False,
