@@ -98,3 +98,5 @@
     max_graph_overlaps_per_segment: 8
     max_verified_overlaps_per_segment: 16
     max_optimized_segments: 16
+    matcher_idle_updates: 20
+    reverify_growth: 0.25

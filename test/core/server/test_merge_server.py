@@ -409,15 +409,20 @@ def test_a_restarted_server_takes_settled_pairs_hypotheses_from_its_store(offlin
     srv.close()
 
 
-def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_they_grow(offline):
+@pytest.mark.parametrize("idle_updates", [1, 3])
+def test_settled_pairs_keep_only_their_hypotheses_and_are_matched_afresh_when_they_grow(offline, idle_updates):
+    """A pair's matcher outlives its last growth by matcher_idle_updates updates, then only
+    its hypotheses stay; the same merge either way."""
     segs, ref = offline
-    srv = MergeServer(ServerConfig())
+    srv = MergeServer(ServerConfig(matcher_idle_updates=idle_updates))
     held_back = segs["A"].keyframes[-1]
     for kf in _all_keyframes(segs):
         if kf is not held_back:
             srv.add_keyframe(kf)
     assert srv.update().stats["pairs_matching"] == 6  # every pair of A, B, C, D is new
-    assert srv.update().stats["pairs_matching"] == 0  # nothing grew: matchers dropped
+    for _ in range(idle_updates - 1):
+        assert srv.update().stats["pairs_matching"] == 6  # nothing grew: matchers kept a while
+    assert srv.update().stats["pairs_matching"] == 0  # idle long enough: matchers dropped
     srv.add_keyframe(held_back)
     r = srv.update()
     assert r.stats["pairs_matching"] == 3  # A's pairs, matched afresh
@@ -452,7 +457,7 @@ def test_overlaps_beyond_max_verified_per_segment_are_left_unverified_then_forgo
         return [(o.seg_a, o.seg_b, o.direction, o.status) for o in r.overlaps]
 
     monkeypatch.setattr(verify_mod, "icp_point_to_plane", counting_icp)
-    config = ServerConfig(max_verified_overlaps_per_segment=1)
+    config = ServerConfig(max_verified_overlaps_per_segment=1, matcher_idle_updates=1)
     srv = MergeServer(config)
     # the last keyframe comes after one update: the weakest's pair still grows, so it is held
     held_back = segs[weakest[1]].keyframes[-1]

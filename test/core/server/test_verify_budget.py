@@ -87,3 +87,26 @@ def test_a_budget_of_zero_is_no_limit_and_a_negative_one_is_refused() -> None:
     with pytest.raises(ValueError, match="verify_budget_s"):
         srv.update(-1.0)
     srv.close()
+
+
+@pytest.mark.parametrize("reverify_growth", [0.0, 0.25])
+def test_growing_overlaps_wait_for_growth_between_verifications_and_end_in_the_one_shot_merge(reverify_growth):
+    """With a budget (live), an overlap of a segment still growing is verified again only
+    once it has reverify_growth more matches; the result after the stream is the one-shot's."""
+    segs = scenario()
+    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
+    stream = _stream(segs)
+    reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
+    results: list = []
+    config = ServerConfig(reverify_growth=reverify_growth)
+    streamed = serve(MergeServer(config), stream, lambda s, i: submaps[(s, i)], update_every=5,
+                     verify_budget_s=100.0, on_result=results.append)
+    waiting = [r.verifications_waiting for r in results]
+    if reverify_growth:
+        assert max(waiting) > 0, waiting
+    else:
+        assert max(waiting) == 0, waiting
+    assert results[-1].verifications_waiting == 0  # the updates after the stream have no budget
+    assert _summary(streamed) == _summary(reference)
+    for seg, T in reference.T_map_odom.items():
+        np.testing.assert_allclose(streamed.T_map_odom[seg], T, atol=1e-6, err_msg=seg)

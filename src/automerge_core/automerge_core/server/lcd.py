@@ -96,7 +96,10 @@ class LcdConfig:
     directions_in_parallel: the two directions' sequence costs of each block of
         the difference matrix are computed in two threads (numpy releases the GIL
         in its loops, so a second core works beside the first, as BLAS does in the
-        GEMM before them); the results are the same bits either way.
+        GEMM before them); the results are the same bits either way. Blocks of fewer
+        than 100,000 cells (a few new keyframes against a segment: most of a live
+        server's matching) stay in one thread, where handing them over took longer
+        than the work (0.55 against 0.19 ms per grow by 2 keyframes of a 400 x 400 pair).
     """
 
     sequence_length: int = 7
@@ -327,6 +330,10 @@ class _DirectionState:
         self.col_arg[cols] = np.where(better, ca + r0, self.col_arg[cols])
 
 
+# Blocks smaller than this stay in one thread (LcdConfig.directions_in_parallel).
+_PARALLEL_MIN_CELLS = 100_000
+
+
 class PairMatcher:
     """Incremental sequence matching of one pair of segments (a, b).
 
@@ -382,7 +389,7 @@ class PairMatcher:
                 self.state[d].merge_block(S, r_lo, c0)
                 return float(S.sum(dtype=np.float64)), float(np.einsum("ij,ij->", S, S, dtype=np.float64))
 
-            if pool is None:
+            if pool is None or shape[0] * shape[1] < _PARALLEL_MIN_CELLS:
                 sums = [direction(d) for d in DIRECTIONS]
             else:  # numpy releases the GIL in these loops: the second core takes the reverse windows
                 later = pool.submit(direction, DIRECTIONS[1])

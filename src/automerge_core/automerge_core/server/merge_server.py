@@ -136,6 +136,21 @@ class ServerConfig:
         former frame stay frozen as one rigid group, placed by a single pose in the
         new one (automerge_core.server.backend). The frozen poses are stored, so a
         restarted server keeps them.
+    matcher_idle_updates: a pair's incremental matcher (its difference matrix's row and
+        column minima, automerge_core.server.lcd.PairMatcher) is kept this many updates
+        after either segment last grew (>= 1). A live server's updates outpace a robot's
+        keyframes now and then; a matcher dropped at the first update without a new
+        keyframe matched its whole pair again at the next one, for every pair of the
+        segment: most of a city-scale update's time (docs/results.md). A matcher holds
+        about 12 bytes per keyframe of its pair.
+    reverify_growth: in an update with a verification budget (a live server's,
+        ``update(verify_budget_s)``), an overlap of a segment that is still growing is
+        tested and registered again only once it has this fraction more matches than when
+        it was last tested (>= 0; 0: at every growth step); meanwhile it stands as last
+        verified (automerge_core.server.verify.Verifier.begin_update). An update without a
+        budget verifies every hypothesis as it is, so the final result is the one-shot
+        merge's. At 0.25 an overlap that grows from 10 to 400 matches is verified about 17
+        times instead of at each of hundreds of updates.
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -154,6 +169,8 @@ class ServerConfig:
     max_graph_overlaps_per_segment: int = 8
     max_verified_overlaps_per_segment: int = 16
     max_optimized_segments: int = 16
+    matcher_idle_updates: int = 20
+    reverify_growth: float = 0.25
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.distinct, self.clustering, self.backend, self.auth):
@@ -175,6 +192,10 @@ class ServerConfig:
             raise ConfigError("max_verified_overlaps_per_segment >= 0 required (0: verify all)")
         if self.max_optimized_segments < 1:
             raise ConfigError("max_optimized_segments >= 1 required")
+        if self.matcher_idle_updates < 1:
+            raise ConfigError("matcher_idle_updates >= 1 required")
+        if self.reverify_growth < 0:
+            raise ConfigError("reverify_growth >= 0 required (0: verify every growth step)")
 
 
 class _StepClock:
@@ -203,6 +224,9 @@ class MergeServer:
         self.store = KeyframeStore(store_path, self.config.store)
         self._segments: dict[str, SegmentArrays] = {}
         self._matchers: dict[tuple[str, str], PairMatcher] = {}
+        self._grew: set[str] = set()  # segments with new keyframes since the previous update
+        self._last_grew: dict[str, int] = {}  # segment -> revision of the update it last grew in
+        self._stored_pairs: set[tuple[str, str]] = set()  # settled pairs whose hypotheses are stored
         self._hypotheses: dict[tuple[str, str], list[OverlapHypothesis]] = {}
         cfg = self.config
         self.verifier = Verifier(self.store, self._segments, cfg.registration, cfg.store.keep_geometry,
@@ -360,15 +384,17 @@ class MergeServer:
             what is verified go out without waiting for the rest. The verdicts depend on the
             hypotheses alone and are cached, so once an update defers nothing its result is
             that of an unlimited one (nothing is forgotten while something is deferred).
+            With a budget, overlaps that are still growing wait for ``reverify_growth``
+            more matches between two verifications (``result.verifications_waiting``).
         """
         if verify_budget_s < 0:
             raise ValueError(f"verify_budget_s must be >= 0, not {verify_budget_s}")
         clock = _StepClock()
         self._revision += 1
         self.store.set_meta("revision", self._revision)
-        self.verifier.begin_update(verify_budget_s)
         segs = self._active()
         self._match_new_keyframes(segs)
+        self.verifier.begin_update(verify_budget_s, self.config.reverify_growth, self._grew)
         clock.lap("match")
         self.verifier.released = set()
         candidates = self._verify_hypotheses()
@@ -389,6 +415,7 @@ class MergeServer:
         release_free_heap()  # what this update's graphs and ICPs freed (automerge_core.heap)
         clock.lap("result")
         result.verifications_deferred = self.verifier.deferred
+        result.verifications_waiting = self.verifier.waiting
         result.timings_s = {**clock.laps, "distinct": self.verifier.distinct_s, "icp": self.verifier.icp_s,
                             "total": clock.total()}
         return result
@@ -425,20 +452,27 @@ class MergeServer:
 
     def _match_new_keyframes(self, segs: list[str]) -> None:
         """Step 1: sequence matching of every pair of segments with a new keyframe since the
-        previous update. Matchers live only while one of their segments grows: a settled
-        pair keeps just its hypotheses (if any), so the memory of the pairs is that of the
-        growing segments', not the square of all segments; a pair whose segment grows
-        again is matched afresh (the same costs, all recomputed). Settled pairs'
+        previous update. Matchers live while one of their segments grows, and
+        ``matcher_idle_updates`` updates beyond: a robot's segment misses an update now
+        and then (updates run back to back while verifications are deferred, faster than
+        its keyframes come), and a matcher dropped then would match the whole pair afresh
+        at its next keyframe, all of it recomputed for every pair of a growing segment. A
+        pair idle longer keeps just its hypotheses (if any), so the memory of the pairs is
+        that of the growing segments', not the square of all segments; should it grow
+        again it is matched afresh (the same costs, all recomputed). Settled pairs'
         hypotheses are stored, so a restarted server matches again only the pairs of the
         segments that grew in or after the last update, not every pair."""
         L = self.config.lcd.sequence_length
         ready = [s for s in segs if self._segments[s].n >= L]
-        grew = {s for s in ready if not self._settled(s)}
+        self._grew = grew = {s for s in ready if not self._settled(s)}
+        for s in grew:
+            self._last_grew[s] = self._revision
         for ai, a in enumerate(ready):
             A = self._segments[a]
             for b in ready[ai + 1:]:
                 if a not in grew and b not in grew:
                     continue
+                self._stored_pairs.discard((a, b))
                 B = self._segments[b]
                 m = self._matchers.get((a, b))
                 if m is None:
@@ -449,9 +483,13 @@ class MergeServer:
                         self._hypotheses[(a, b)] = hyps
                     else:
                         self._hypotheses.pop((a, b), None)
-        settled = [k for k in self._matchers if k[0] not in grew and k[1] not in grew]
-        for pair in settled:
+        settled = [k for k in self._matchers if k[0] not in grew and k[1] not in grew and k not in self._stored_pairs]
+        idle_since = self._revision - self.config.matcher_idle_updates
+        for pair in [k for k in self._matchers if max(self._last_grew.get(k[0], 0), self._last_grew.get(k[1], 0))
+                     <= idle_since]:
             del self._matchers[pair]
+            self._stored_pairs.discard(pair)
+        self._stored_pairs.update(k for k in settled if k in self._matchers)
         with self.store.transaction():  # their hypotheses are final until a segment grows
             self._store_hypotheses(settled)
             self.store.set_meta("settled_n", {s: self._segments[s].n for s in segs if self._settled(s)})
@@ -473,7 +511,8 @@ class MergeServer:
         hyps = [h for pair in sorted(self._hypotheses) for h in self._hypotheses[pair]]
         candidates, forget = verify_heaviest(
             hyps, [overlap_weight(h.length_m, h.feature_distance, ccfg) for h in hyps], self.verifier.verify,
-            lambda h: (h.seg_a, h.seg_b) not in self._matchers, self.config.max_verified_overlaps_per_segment)
+            lambda h: h.seg_a not in self._grew and h.seg_b not in self._grew,
+            self.config.max_verified_overlaps_per_segment)
         if forget and not self.verifier.deferred:  # a deferred verdict could have kept them
             self._forget([hyps[k] for k in forget])
         return candidates
@@ -531,7 +570,7 @@ class MergeServer:
         stats["overlaps_released_by_loop"] = sum(
             1 for c in candidates if c.distinct is not None and c.distinct.reason.startswith("released"))
         stats["segments_frozen"] = self.graphs.num_frozen()  # as of the next update
-        stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew
+        stats["pairs_matching"] = len(self._matchers)  # pairs with a segment that grew lately
         stats["overlaps_unverified"] = sum(map(len, self._hypotheses.values())) - len(candidates)  # not forgotten
         sol = consensus.solution
         links: list[dict] = [{"from": ln.seg_a, "to": ln.seg_b, "sigma_m": round(float(ln.sigmas[3:].max()), 3),

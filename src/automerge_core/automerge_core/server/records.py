@@ -103,6 +103,8 @@ class MergeResult:
         ``stats``, which depends on the keyframes only.
     verifications_deferred: hypotheses whose registration this update's budget left to
         the next (MergeServer.update's verify_budget_s; 0 when it had none).
+    verifications_waiting: hypotheses of growing overlaps standing as last verified until
+        they grow by ServerConfig.reverify_growth (with a budget only).
     """
 
     revision: int
@@ -120,6 +122,7 @@ class MergeResult:
     links: list[dict] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict, compare=False)
     verifications_deferred: int = 0
+    verifications_waiting: int = 0
     _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
 
     @property

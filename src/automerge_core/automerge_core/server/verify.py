@@ -172,8 +172,14 @@ class Verifier:
         self.icp_s = 0.0  # wall time of sub-map registration [s]
         self.distinct_s = 0.0  # of distinctiveness tests [s]
         self.deferred = 0
+        # growing overlaps between two verifications (begin_update's reverify_growth)
+        self.reverify_growth = 0.0
+        self.growing: set[str] = set()  # segments with new keyframes in this update
+        self.waiting = 0
+        self._verified_matches: dict[tuple[str, str, str], int] = {}  # pair, direction -> matches when last tested
 
-    def begin_update(self, budget_s: float = 0.0) -> None:
+    def begin_update(self, budget_s: float = 0.0, reverify_growth: float = 0.0,
+                     growing: set[str] | None = None) -> None:
         """A new update, which may spend ``budget_s`` [s] of wall time verifying (the
         distinctiveness tests and the sub-map registrations that are not cached; 0: no
         limit). Past half of it, a hypothesis that only refines an accepted overlap (one
@@ -184,8 +190,19 @@ class Verifier:
         update does at least one: the deferred work always ends. Overlaps that could join
         two maps get the second half of the budget to themselves, so the growth of overlaps
         already accepted, which recurs at every update while robots drive along each other,
-        cannot starve them."""
+        cannot starve them.
+
+        reverify_growth (with a budget only): while one of its segments grows (in
+        ``growing``), an overlap tested before is tested again only once it has this
+        fraction more matches than then (it waits meanwhile, :attr:`waiting` counts it, as
+        if its geometry were on the way). An overlap between two robots driving along each
+        other grows at every update, and each of its versions is a new hypothesis: tested
+        and registered at every step, a city's growing overlaps took the whole budget and
+        more, and the new ones waited behind them. Without a budget (offline, a save, the
+        final result) every hypothesis is verified as it is."""
         self.budget_s, self.icp_s, self.distinct_s, self.deferred = float(budget_s), 0.0, 0.0, 0
+        self.reverify_growth = float(reverify_growth) if budget_s > 0 else 0.0
+        self.growing, self.waiting = set(growing or ()), 0
 
     @property
     def spent_s(self) -> float:
@@ -193,9 +210,16 @@ class Verifier:
         return self.icp_s + self.distinct_s
 
     def _deferred(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate | None:
-        """The stand-in of ``h`` when the budget defers its next step (a test or a
-        registration not cached), else None (go on)."""
-        if self.budget_s <= 0 or self.spent_s < 0.5 * self.budget_s:
+        """The stand-in of ``h`` when its next step (a test or a registration not cached)
+        waits for more growth or the budget defers it, else None (go on)."""
+        if self.budget_s <= 0:
+            return None
+        if self.reverify_growth > 0 and (h.seg_a in self.growing or h.seg_b in self.growing):
+            before = self._verified_matches.get((h.seg_a, h.seg_b, h.direction))
+            if before is not None and len(h.idx_a) < (1.0 + self.reverify_growth) * before:
+                self.waiting += 1
+                return self._interim(h) or Candidate(h, T_rough, None)
+        if self.spent_s < 0.5 * self.budget_s:
             return None
         interim = self._interim(h)
         if interim is None and self.spent_s < self.budget_s:
@@ -249,6 +273,7 @@ class Verifier:
             res = distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
                                   self.distinct_config, (h.seg_a, h.seg_b))
             self.distinct_s += time.perf_counter() - t0
+            self._verified_matches[(h.seg_a, h.seg_b, h.direction)] = len(h.idx_a)
         self._distinct_now[key] = res
         return res
 
@@ -316,6 +341,7 @@ class Verifier:
                                  lambda i, j, T0, again: self._register_pair(h.seg_a, i, h.seg_b, j, T0, again),
                                  centre_b, rcfg)
         self.icp_s += time.perf_counter() - t0
+        self._verified_matches[(h.seg_a, h.seg_b, h.direction)] = len(h.idx_a)
         verification = Verification.of(res)
         self.store.put_registration(key, verification.to_dict())
         if not self.keep_geometry:
