@@ -26,6 +26,10 @@ from automerge_core.geometry import inv_T
 
 if TYPE_CHECKING:
     from scipy.spatial import cKDTree
+    from tqdm import tqdm
+
+    from automerge_core.sim.generate import Scenario
+    from automerge_core.sim.lidar import RayCaster
 
 __all__ = [
     "TrainingSubmapConfig",
@@ -36,6 +40,7 @@ __all__ = [
     "build_segment_map",
     "load_sim_submaps",
     "simulate_submaps",
+    "simulate_segment_map",
 ]
 
 log = logging.getLogger(__name__)
@@ -319,7 +324,6 @@ def simulate_submaps(
     scen = build_scenario(get_preset(preset), seed)
     model = get_lidar_model(lidar)
     caster = RayCaster(scen.world, model)
-    col_times = np.asarray(caster.col_times, dtype=np.float64)
     chosen = [i for i, n in enumerate(scen.names) if segments is None or n in segments]
     total = sum(len(scen.scan_times(i, model)[:: cfg.scan_stride]) for i in chosen)
     bar = None
@@ -327,41 +331,52 @@ def simulate_submaps(
         from tqdm import tqdm
 
         bar = tqdm(total=total, desc=f"sim {preset}:{seed} {lidar}", unit="sweep")
-    maps = []
-    for i in chosen:
-        traj = scen.trajectories[i]
-        times = scen.scan_times(i, model)
-        chunks: list[np.ndarray] = []
-        merged = np.zeros((0, 3), dtype=np.float32)
-        sweeps = range(0, len(times), cfg.scan_stride)
-        drifting = cfg.drift_tilt_deg > 0 or cfg.drift_yaw_deg > 0 or cfg.drift_z_m > 0
-        if drifting:
-            xyz = traj.poses(times[list(sweeps)])[:, :3, 3]
-            path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
-            D, dz = _drift_poses(path, cfg, np.random.default_rng([seed, 5, i]))
-        for n, k in enumerate(sweeps):
-            T_cols = traj.poses(times[k] + col_times)
-            sweep = caster.cast(T_cols, np.random.default_rng([seed, 3, i, k]))
-            if drifting:  # cast from the true poses, accumulated with the erring ones
-                T_cols = T_cols @ D[n]
-                T_cols[:, 2, 3] += dz[n]
-            pts = np.asarray(sweep.points, dtype=np.float64)
-            t = np.asarray(sweep.time, dtype=np.float64)
-            keep = np.linalg.norm(pts, axis=1) < cfg.max_scan_range_m
-            pts, t = pts[keep], t[keep]
-            col = np.clip(np.searchsorted(col_times, t), 1, len(col_times) - 1)
-            col -= (t - col_times[col - 1]) < (col_times[col] - t)
-            world = np.einsum("nij,nj->ni", T_cols[col, :3, :3], pts) + T_cols[col, :3, 3]
-            chunks.append(voxel_downsample(world, cfg.voxel_m))
-            if len(chunks) >= 50:
-                merged = voxel_downsample(np.concatenate([merged, *chunks]), cfg.voxel_m)
-                chunks = []
-            if bar is not None:
-                bar.update(1)
-        merged = voxel_downsample(np.concatenate([merged, *chunks]), cfg.voxel_m)
-        T_scans = traj.poses(times)
-        kf = keyframe_indices(T_scans, cfg.spacing_m)
-        maps.append(SegmentMap(scen.names[i], merged, T_scans[kf].copy(), cfg.radius_m))
+    maps = [simulate_segment_map(scen, i, caster, cfg, bar=bar) for i in chosen]
     if bar is not None:
         bar.close()
     return SubmapSet.from_segments(maps, lidar, f"{preset}:{seed}")
+
+
+def simulate_segment_map(scen: Scenario, i: int, caster: RayCaster, cfg: TrainingSubmapConfig, *,
+                         bar: tqdm | None = None) -> SegmentMap:
+    """Segment ``i`` of a scenario accumulated in the world frame from every ``scan_stride``-th
+    sweep (see :func:`simulate_submaps`; the same noise and drift seeds), with keyframes at
+    :func:`keyframe_indices`. ``bar``: a progress bar advanced by one per sweep cast.
+
+    Also what :mod:`automerge_core.sim.keyframes` cuts the agents' keyframe-level output from
+    (one scenario, many segments: the scenario is built once)."""
+    seed = scen.seed
+    col_times = np.asarray(caster.col_times, dtype=np.float64)
+    traj = scen.trajectories[i]
+    times = scen.scan_times(i, caster.model)
+    chunks: list[np.ndarray] = []
+    merged = np.zeros((0, 3), dtype=np.float32)
+    sweeps = range(0, len(times), cfg.scan_stride)
+    drifting = cfg.drift_tilt_deg > 0 or cfg.drift_yaw_deg > 0 or cfg.drift_z_m > 0
+    if drifting:
+        xyz = traj.poses(times[list(sweeps)])[:, :3, 3]
+        path = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xyz, axis=0), axis=1))])
+        D, dz = _drift_poses(path, cfg, np.random.default_rng([seed, 5, i]))
+    for n, k in enumerate(sweeps):
+        T_cols = traj.poses(times[k] + col_times)
+        sweep = caster.cast(T_cols, np.random.default_rng([seed, 3, i, k]))
+        if drifting:  # cast from the true poses, accumulated with the erring ones
+            T_cols = T_cols @ D[n]
+            T_cols[:, 2, 3] += dz[n]
+        pts = np.asarray(sweep.points, dtype=np.float64)
+        t = np.asarray(sweep.time, dtype=np.float64)
+        keep = np.linalg.norm(pts, axis=1) < cfg.max_scan_range_m
+        pts, t = pts[keep], t[keep]
+        col = np.clip(np.searchsorted(col_times, t), 1, len(col_times) - 1)
+        col -= (t - col_times[col - 1]) < (col_times[col] - t)
+        world = np.einsum("nij,nj->ni", T_cols[col, :3, :3], pts) + T_cols[col, :3, 3]
+        chunks.append(voxel_downsample(world, cfg.voxel_m))
+        if len(chunks) >= 50:
+            merged = voxel_downsample(np.concatenate([merged, *chunks]), cfg.voxel_m)
+            chunks = []
+        if bar is not None:
+            bar.update(1)
+    merged = voxel_downsample(np.concatenate([merged, *chunks]), cfg.voxel_m)
+    T_scans = traj.poses(times)
+    kf = keyframe_indices(T_scans, cfg.spacing_m)
+    return SegmentMap(scen.names[i], merged, T_scans[kf].copy(), cfg.radius_m)
