@@ -112,9 +112,10 @@ class Dataset:
 
 
 def load_dataset(preset: str, seed: int, work: Path, *, lidar: str = "", segments: list[str] | None = None,
-                 max_km: float = 0.0, jobs: int = 1, progress: bool = True) -> Dataset:
+                 max_km: float = 0.0, jobs: int = 1, drift_seed: int = -1, progress: bool = True) -> Dataset:
     """The keyframes of ``segments`` (default: the plan's first segments up to ``max_km``, all
-    when 0) of preset/seed, generated unless cached in WORK/keyframes/."""
+    when 0) of preset/seed, generated unless cached in WORK/keyframes/. ``drift_seed`` >= 0:
+    the odometry poses drawn again (another drift and start frame per segment, same sub-maps)."""
     from automerge_core.sim.generate import build_scenario
     from automerge_core.sim.keyframes import KeyframeSimConfig, SegmentKeyframes
 
@@ -150,6 +151,12 @@ def load_dataset(preset: str, seed: int, work: Path, *, lidar: str = "", segment
         took = _generate_job(preset, seed, lidar, missing, str(out_dir), progress, cfg)
     gen_s = (time.perf_counter() - t1 + t_scen) if missing else 0.0
     segs = {n: SegmentKeyframes.load(out_dir / f"{n}.npz") for n in names}
+    if drift_seed >= 0:
+        from automerge_core.sim.keyframes import odometry_poses
+
+        for n, s in segs.items():
+            rng = np.random.default_rng([seed, 23, scen.names.index(n), drift_seed])
+            s.T_odom_keyframe = odometry_poses(s.T_world_keyframe, cfg, rng)
     chosen = set(names)
     overlaps = [o for o in scen.overlaps if o["a"] in chosen and o["b"] in chosen]
     return Dataset(preset, seed, names, segs, overlaps, gen_s, took)
@@ -310,7 +317,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     return {
         "preset": data.preset, "seed": data.seed, "segments": len(data.names), "km": round(km, 2),
         "keyframes": data.num_keyframes, "keyframes_held": held, "robots": robots, "order_seed": order_seed,
-        "mode": "live" if live_rate else f"every {update_every} keyframes",
+        "mode": (f"live, x{rate:g}, every {update_period_s:g} s" if live_rate else
+                 f"every {update_every} keyframes" if update_every else "one after all keyframes (offline)"),
         "overlaps": {k: ev["overlaps"][k] for k in ("precision", "recall", "false_positives", "missed")},
         "true_overlaps_50m": sum(float(o["length_m"]) >= 50 for o in data.overlaps),
         "clusters_expected": ev["clusters_expected"], "clusters_found": outputs.clusters,
@@ -546,6 +554,8 @@ def main() -> int:
     ap.add_argument("--max-km", type=float, default=0.0, help="the plan's first segments up to this many km")
     ap.add_argument("--jobs", type=int, default=1, help="generation processes")
     ap.add_argument("--generate-only", action="store_true", help="generate (and cache) the keyframes, no merge")
+    ap.add_argument("--drift-seed", type=int, default=-1,
+                    help=">= 0: draw the odometry drift and start frames again with this seed (no ray casting)")
     ap.add_argument("--robots", type=int, default=10)
     ap.add_argument("--order-seed", type=int, default=0)
     ap.add_argument("--update-every", type=int, default=200, help="keyframes between updates (not --live-rate)")
@@ -555,7 +565,7 @@ def main() -> int:
     ap.add_argument("--profile-at", type=int, default=0, help="cProfile the first update at this many keyframes")
     ap.add_argument("--compare-full", type=Path, default=None,
                     help="report.json of the full pipeline on the same preset/seed (automerge merge --ground-truth)")
-    ap.add_argument("--plots", type=Path, default=ROOT / "docs" / "city_scale", help="plot file prefix ('' none)")
+    ap.add_argument("--plots", default=str(ROOT / "docs" / "city_scale"), help="plot file prefix ('': none)")
     ap.add_argument("--calibration", action="store_true", help="print the drift model against the agent's, exit")
     args = ap.parse_args()
     if args.calibration:
@@ -566,7 +576,8 @@ def main() -> int:
     args.work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     data = load_dataset(args.preset, args.seed, args.work, lidar=args.lidar,
-                        segments=[s for s in args.segments.split(",") if s], max_km=args.max_km, jobs=args.jobs)
+                        segments=[s for s in args.segments.split(",") if s], max_km=args.max_km, jobs=args.jobs,
+                        drift_seed=args.drift_seed)
     print(f"{len(data.names)} segments, {data.length_m / 1000:.1f} km, {data.num_keyframes} keyframes; "
           f"generation {data.generation_s:.0f} s", flush=True)
     if args.generate_only:
@@ -582,8 +593,9 @@ def main() -> int:
     print(f"\ntotal wall time {res['total_s']:.0f} s")
     if res["profile"]:
         print("\n" + res["profile"])
-    if str(args.plots):
-        for p in [*plot(res, args.plots), plot_map(data, res, args.plots)]:
+    if args.plots:
+        prefix = Path(args.plots)
+        for p in [*plot(res, prefix), plot_map(data, res, prefix)]:
             print(f"wrote {p}")
     name = "city_scale" + ("_live" if args.live_rate else "") + ".json"
     (args.work / name).write_text(json.dumps(res, indent=1, default=lambda o: o if not isinstance(o, np.generic)

@@ -49,7 +49,7 @@ if TYPE_CHECKING:
     from automerge_core.sim.generate import Scenario
     from automerge_core.sim.lidar import RayCaster
 
-__all__ = ["OdometryDriftConfig", "KeyframeSimConfig", "SegmentKeyframes", "drift_poses",
+__all__ = ["OdometryDriftConfig", "KeyframeSimConfig", "SegmentKeyframes", "drift_poses", "odometry_poses",
            "simulate_segment_keyframes"]
 
 
@@ -261,6 +261,14 @@ def _random_frame(rng: np.random.Generator, offset_m: float) -> np.ndarray:
     return T
 
 
+def odometry_poses(T_world_keyframe: np.ndarray, cfg: KeyframeSimConfig, rng: np.random.Generator) -> np.ndarray:
+    """(K, 4, 4) T_odom_keyframe of true poses: drifted (:func:`drift_poses`, ``cfg.drift``) and
+    put in a random odometry frame (``cfg.start_offset_m``). Cheap: another draw of the drift
+    (another ``rng``) needs no ray casting."""
+    T_est_world = drift_poses(T_world_keyframe, cfg.drift, rng)
+    return _random_frame(rng, cfg.start_offset_m)[None] @ T_est_world
+
+
 def _travel_yaw(T_kf: np.ndarray, dist_kf: float, dist: np.ndarray, xyz: np.ndarray, chord_m: float) -> float:
     """Direction of travel in the keyframe frame, from the centred chord of the path
     (as :meth:`automerge_core.agent.submap.SubmapBuilder.travel_yaw`)."""
@@ -310,9 +318,7 @@ def simulate_segment_keyframes(scen: Scenario, i: int, caster: RayCaster, cfg: K
         hints.append(principal_yaw(submap))
         wires.append(builder.wire_copy(submap, seed=n))
         sizes.append(len(submap))
-    rng = np.random.default_rng([scen.seed, 23, i])
-    T_est_world = drift_poses(T_world, cfg.drift, rng)
-    T_odom = _random_frame(rng, cfg.start_offset_m)[None] @ T_est_world
+    T_odom = odometry_poses(T_world, cfg, np.random.default_rng([scen.seed, 23, i]))
     period = caster.model.period_s
     send = np.interp(dist[idx] + agent.submap.extract_after_m, dist, times, right=times[-1]) + period
     offsets = np.r_[0, np.cumsum([len(w) for w in wires])].astype(np.int64)
