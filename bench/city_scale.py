@@ -225,6 +225,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     updates: list[dict[str, float]] = []
     profile: str = ""
     held = 0
+    rss_start = rss_mb()  # the bench's own (dataset, imports) before the server holds anything
     t_start = time.perf_counter()
 
     def answer() -> None:
@@ -327,7 +328,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         "updates": updates, "update_s": _percentiles([u["update_s"] for u in updates]),
         "update_s_by_1000": {f"{b * 1000}-{b * 1000 + 999}": _percentiles(v) for b, v in sorted(bins.items())},
         "update_s_at_20000_plus": _percentiles(late),
-        "rss_mb_final": rss_mb(), "rss_mb_peak": max((u["rss_mb"] for u in updates), default=float("nan")),
+        "rss_mb_start": rss_start, "rss_mb_final": rss_mb(),
+        "rss_mb_peak": max((u["rss_mb"] for u in updates), default=float("nan")),
         "bytes_received": bytes_in, "robot_kb_per_km": robot_kb_per_km,
         "descriptor_kb_per_km": sum(b["descriptor"] for b in bytes_in.values()) / 1000 / max(km, 1e-9),
         "geometry_kb_per_km": sum(b["geometry"] for b in bytes_in.values()) / 1000 / max(km, 1e-9),
@@ -370,7 +372,8 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("update time p50 / p95 / max", "{p50:.3f} / {p95:.3f} / {max:.3f} s".format(**res["update_s"])),
         ("update time p95 at >= 20,000 keyframes", "{p95:.3f} s ({n} updates)".format(**res["update_s_at_20000_plus"])
          if res["update_s_at_20000_plus"]["n"] else "not reached"),
-        ("RSS peak / final", f"{res['rss_mb_peak']:.0f} / {res['rss_mb_final']:.0f} MiB"),
+        ("RSS before the merge / peak / final",
+         f"{res['rss_mb_start']:.0f} / {res['rss_mb_peak']:.0f} / {res['rss_mb_final']:.0f} MiB"),
         ("bytes per robot per km", f"{min(rk):.0f}-{max(rk):.0f} kB/km (median {np.median(rk):.0f}); descriptors "
                                    f"{res['descriptor_kb_per_km']:.0f}, geometry {res['geometry_kb_per_km']:.0f} kB/km "
                                    f"({res['geometry_messages']} sub-maps)" if rk else "-"),
