@@ -112,10 +112,13 @@ class Dataset:
 
 
 def load_dataset(preset: str, seed: int, work: Path, *, lidar: str = "", segments: list[str] | None = None,
-                 max_km: float = 0.0, jobs: int = 1, drift_seed: int = -1, progress: bool = True) -> Dataset:
+                 max_km: float = 0.0, jobs: int = 1, drift_seed: int = -1, drift_scale: float = 1.0,
+                 progress: bool = True) -> Dataset:
     """The keyframes of ``segments`` (default: the plan's first segments up to ``max_km``, all
     when 0) of preset/seed, generated unless cached in WORK/keyframes/. ``drift_seed`` >= 0:
-    the odometry poses drawn again (another drift and start frame per segment, same sub-maps)."""
+    the odometry poses drawn again (another drift and start frame per segment, same sub-maps);
+    ``drift_scale`` != 1: drawn again (seed max(drift_seed, 0)) with every drift figure of
+    OdometryDriftConfig times this (0: exact odometry in a random frame; a diagnostic)."""
     from automerge_core.sim.generate import build_scenario
     from automerge_core.sim.keyframes import KeyframeSimConfig, SegmentKeyframes
 
@@ -151,12 +154,18 @@ def load_dataset(preset: str, seed: int, work: Path, *, lidar: str = "", segment
         took = _generate_job(preset, seed, lidar, missing, str(out_dir), progress, cfg)
     gen_s = (time.perf_counter() - t1 + t_scen) if missing else 0.0
     segs = {n: SegmentKeyframes.load(out_dir / f"{n}.npz") for n in names}
-    if drift_seed >= 0:
+    if drift_seed >= 0 or drift_scale != 1.0:
+        import dataclasses
+
         from automerge_core.sim.keyframes import odometry_poses
 
+        d = cfg.drift
+        scaled = dataclasses.replace(
+            cfg, drift=dataclasses.replace(d, **{f.name: getattr(d, f.name) * drift_scale
+                                                 for f in dataclasses.fields(d) if f.name != "tilt_length_m"}))
         for n, s in segs.items():
-            rng = np.random.default_rng([seed, 23, scen.names.index(n), drift_seed])
-            s.T_odom_keyframe = odometry_poses(s.T_world_keyframe, cfg, rng)
+            rng = np.random.default_rng([seed, 23, scen.names.index(n), max(drift_seed, 0)])
+            s.T_odom_keyframe = odometry_poses(s.T_world_keyframe, scaled, rng)
     chosen = set(names)
     overlaps = [o for o in scen.overlaps if o["a"] in chosen and o["b"] in chosen]
     return Dataset(preset, seed, names, segs, overlaps, gen_s, took)
@@ -206,9 +215,10 @@ def _percentiles(v: list[float]) -> dict[str, float]:
 
 def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_every: int = 200,
              live_rate: bool = False, rate: float = 1.0, update_period_s: float = 1.0, profile_at: int = 0,
-             progress: bool = True, server_config: Any = None) -> dict[str, Any]:
+             progress: bool = True, server_config: Any = None, progress_file: Path | None = None) -> dict[str, Any]:
     """Stream ``data`` through a MergeServer as the fleet delivers it and score the result
-    (see the module docstring). Returns the figures (JSON-able)."""
+    (see the module docstring). Returns the figures (JSON-able). ``progress_file``: the
+    updates so far are written there after every update (what a run cut short leaves)."""
     from tqdm import tqdm
 
     from automerge_core.eval.evaluate import evaluate_outputs
@@ -252,6 +262,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         updates.append({"keyframes": held, "update_s": dt, "rss_mb": rss_mb(), "wall_s": time.perf_counter() - t_start,
                         "sim_s": sim_s, "clusters": int(result.stats.get("clusters", 0)),
                         "needed_geometry": len(server.needed_geometry())})
+        if progress_file is not None:
+            progress_file.write_text(json.dumps({"updates": updates, "profile": profile}))
         return result
 
     def deliver(k: int) -> None:
@@ -339,6 +351,9 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
                                 / max(sum(data.segments[n].length_m for n in data.generation_s_per_segment) / 1000,
                                       1e-9)) if data.generation_s_per_segment else None,
         "server_stats": dict(result.stats), "profile": profile,
+        "overlap_records": outputs.extra.get("overlaps", []),
+        "true_overlaps": [{"a": o["a"], "b": o["b"], "length_m": round(float(o["length_m"]), 1)}
+                          for o in data.overlaps],
         "submap_points_median": float(np.median(np.concatenate([s.submap_points for s in data.segments.values()]))),
         "wire_points_median": float(np.median(np.concatenate([np.diff(s.wire_offsets)
                                                               for s in data.segments.values()]))),
@@ -559,6 +574,8 @@ def main() -> int:
     ap.add_argument("--generate-only", action="store_true", help="generate (and cache) the keyframes, no merge")
     ap.add_argument("--drift-seed", type=int, default=-1,
                     help=">= 0: draw the odometry drift and start frames again with this seed (no ray casting)")
+    ap.add_argument("--drift-scale", type=float, default=1.0,
+                    help="every odometry drift figure times this (0: exact odometry; a diagnostic)")
     ap.add_argument("--robots", type=int, default=10)
     ap.add_argument("--order-seed", type=int, default=0)
     ap.add_argument("--update-every", type=int, default=200, help="keyframes between updates (not --live-rate)")
@@ -580,14 +597,15 @@ def main() -> int:
     t0 = time.perf_counter()
     data = load_dataset(args.preset, args.seed, args.work, lidar=args.lidar,
                         segments=[s for s in args.segments.split(",") if s], max_km=args.max_km, jobs=args.jobs,
-                        drift_seed=args.drift_seed)
+                        drift_seed=args.drift_seed, drift_scale=args.drift_scale)
     print(f"{len(data.names)} segments, {data.length_m / 1000:.1f} km, {data.num_keyframes} keyframes; "
           f"generation {data.generation_s:.0f} s", flush=True)
     if args.generate_only:
         return 0
     res = run_city(data, robots=args.robots, order_seed=args.order_seed, update_every=args.update_every,
                    live_rate=args.live_rate, rate=args.rate, update_period_s=args.update_period_s,
-                   profile_at=args.profile_at)
+                   profile_at=args.profile_at,
+                   progress_file=args.work / ("city_scale" + ("_live" if args.live_rate else "") + "_progress.json"))
     res["total_s"] = time.perf_counter() - t0
     res["command"] = " ".join(sys.argv)
     full = full_pipeline_figures(args.compare_full) if args.compare_full else None
