@@ -336,6 +336,11 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         "true_overlaps_50m": sum(float(o["length_m"]) >= 50 for o in data.overlaps),
         "clusters_expected": ev["clusters_expected"], "clusters_found": outputs.clusters,
         "clusters_match": ev["clusters_match"], "wrong_merges": ev["wrong_merges"],
+        # found clusters that join segments of different expected clusters (a wrong merge of
+        # segments that share no road); the wrong_merges above are placements off by more than
+        # 3 m within a cluster (automerge_core.eval.metrics.wrong_merges_from_poses)
+        "clusters_joining_unrelated": sum(not any(set(c) <= set(e) for e in ev["clusters_expected"])
+                                          for c in outputs.clusters),
         "clusters_ate": ev["clusters_ate"], "segments_before_merging": ev["segments_before_merging"],
         "updates": updates, "update_s": _percentiles([u["update_s"] for u in updates]),
         "update_s_by_1000": {f"{b * 1000}-{b * 1000 + 999}": _percentiles(v) for b, v in sorted(bins.items())},
@@ -377,8 +382,11 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("overlap precision / recall (>= 50 m)", f"{ov['precision']:.3f} / {ov['recall']:.3f} of "
                                                  f"{res['true_overlaps_50m']} (false {len(ov['false_positives'])},"
                                                  f" missed {len(ov['missed'])})"),
-        ("wrong merges", f"{len(res['wrong_merges'])}" + (": " + ", ".join(
-            f"{w['segment']} {w['error_m']:.1f} m" for w in res["wrong_merges"][:8]) if res["wrong_merges"] else "")),
+        ("wrong merges: clusters joining unrelated segments", f"{res.get('clusters_joining_unrelated', '-')}"),
+        ("wrong merges: segments placed > 3 m off in their cluster", f"{len(res['wrong_merges'])}" + (
+            " ({:.1f} / {:.1f} / {:.1f} m min / median / max)".format(
+                *np.percentile([w["error_m"] for w in res["wrong_merges"]], [0, 50, 100]))
+            if res["wrong_merges"] else "")),
         ("clusters expected / found", f"{len(res['clusters_expected'])} / {len(res['clusters_found'])} "
                                       f"({'match' if res['clusters_match'] else 'DIFFERENT'})"),
         ("merged keyframe ATE (clusters of >= 2)",
