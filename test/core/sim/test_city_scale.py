@@ -71,7 +71,7 @@ def test_tiny_merges_into_the_expected_clusters(tiny) -> None:
     res = bench.run_city(data, robots=2, order_seed=3, update_every=40, progress=False)
     assert res["clusters_match"], (res["clusters_found"], res["clusters_expected"])
     assert sorted(map(sorted, res["clusters_found"])) == [["seg_00", "seg_01", "seg_02"], ["seg_03"]]
-    assert not res["wrong_merges"]
+    assert not res["wrong_merges"] and res["clusters_joining_unrelated"] == 0
     assert res["overlaps"]["precision"] == 1.0 and res["overlaps"]["recall"] == 1.0
     assert bench.max_cluster_ate(res) < 1.0
     assert res["keyframes_held"] == data.num_keyframes
