@@ -15,14 +15,16 @@ odometry in a random odometry frame per segment) and cached in WORK/keyframes/<p
 A fleet delivers it: ``--robots`` robots each drive one segment at a time (segments in a
 random order, ``--order-seed``; a robot takes the next segment as soon as it is free), every
 keyframe sent when its agent would send it (once the vehicle is 50 m past it). The server
-(automerge_core.server.merge_server.MergeServer with ServerConfig(): config/server.yaml's
-defaults) gets the keyframes in that order without sub-maps, ``update()`` runs every
-``--update-every`` keyframes (default) or, with ``--live-rate``, the keyframes arrive at the
-fleet's real-time rate (times ``--rate``) on the wall clock and the server updates every
-``--update-period-s`` as the server node's timer does (back to back when it falls behind);
-after each update the sub-maps it asks for (needed_geometry) are answered from the agents'
-wire copies. At the end, updates until it asks for none. Every update: its wall time,
-keyframes held, RSS.
+(automerge_core.server.merge_server.MergeServer with config/server.yaml's ServerConfig)
+gets the keyframes in that order without sub-maps, ``update()`` runs every
+``--update-every`` keyframes (default) or, with ``--live-rate``, the keyframes arrive at
+the fleet's real-time rate (times ``--rate``) on the wall clock and the server updates
+every ``--update-period-s`` as the server node's timer does (back to back when it falls
+behind), each update with the node's registration budget (update_verify_budget_s,
+``--verify-budget-s``: what it defers is taken up by the next update, at once; the final
+updates have none, so the result is the one-shot merge's); after each update the sub-maps
+it asks for (needed_geometry) are answered from the agents' wire copies. At the end,
+updates until it asks for none. Every update: its wall time, keyframes held, RSS.
 
 Prints a markdown table: overlap precision / recall (ground-truth overlaps of 50 m or more,
 automerge_core.eval.evaluate), wrong merges, clusters expected / found, merged keyframe ATE
@@ -215,10 +217,16 @@ def _percentiles(v: list[float]) -> dict[str, float]:
 
 def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_every: int = 200,
              live_rate: bool = False, rate: float = 1.0, update_period_s: float = 1.0, profile_at: int = 0,
-             progress: bool = True, server_config: Any = None, progress_file: Path | None = None) -> dict[str, Any]:
+             progress: bool = True, server_config: Any = None, progress_file: Path | None = None,
+             verify_budget_s: float = 0.0) -> dict[str, Any]:
     """Stream ``data`` through a MergeServer as the fleet delivers it and score the result
     (see the module docstring). Returns the figures (JSON-able). ``progress_file``: the
-    updates so far are written there after every update (what a run cut short leaves)."""
+    updates so far are written there after every update (what a run cut short leaves).
+    ``verify_budget_s``: the registration budget of each update but the final ones
+    (MergeServer.update(verify_budget_s); 0: none), as the server node's
+    update_verify_budget_s; what an update defers is taken up by the next, at once in
+    ``live_rate`` mode, as the node does at its next tick. The final updates are unbudgeted,
+    so the result is the one-shot merge's."""
     from tqdm import tqdm
 
     from automerge_core.eval.evaluate import evaluate_outputs
@@ -245,14 +253,14 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             bytes_in[seg]["geometry"] += len(encode_geometry(pts, wire.geometry_resolution_m, wire.zstd_level))
             bytes_in[seg]["geometry_messages"] += 1
 
-    def update(sim_s: float) -> Any:
+    def update(sim_s: float, budget_s: float = 0.0) -> Any:
         nonlocal profile
         prof = None
         if profile_at and not profile and held >= profile_at:
             prof = cProfile.Profile()
             prof.enable()
         t0 = time.perf_counter()
-        result = server.update()
+        result = server.update(verify_budget_s=budget_s)
         dt = time.perf_counter() - t0
         if prof is not None:
             prof.disable()
@@ -261,6 +269,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             profile = f"update() at {held} keyframes, {dt:.2f} s\n" + s.getvalue()
         updates.append({"keyframes": held, "update_s": dt, "rss_mb": rss_mb(), "wall_s": time.perf_counter() - t_start,
                         "sim_s": sim_s, "clusters": int(result.stats.get("clusters", 0)),
+                        "deferred": int(result.verifications_deferred),
+                        **{f"t_{k}": round(float(v), 4) for k, v in result.timings_s.items()},
                         "needed_geometry": len(server.needed_geometry())})
         if progress_file is not None:
             progress_file.write_text(json.dumps({"updates": updates, "profile": profile}))
@@ -281,21 +291,22 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             deliver(k)
             bar.update(1)
             if update_every and (k + 1) % update_every == 0:
-                update(events[k][0])
+                update(events[k][0], verify_budget_s)
                 answer()
                 bar.set_postfix(update_s=f"{updates[-1]['update_s']:.2f}", rss=f"{updates[-1]['rss_mb']:.0f}MB")
     else:
         k = 0
         t0 = time.perf_counter()
         next_update = update_period_s
+        deferred = False  # the last update left verifications to the next: update again at once
         while k < len(events):
             now = (time.perf_counter() - t0) * rate  # fleet seconds
             while k < len(events) and events[k][0] <= now:
                 deliver(k)
                 bar.update(1)
                 k += 1
-            if (time.perf_counter() - t0) >= next_update:
-                update(now)
+            if (time.perf_counter() - t0) >= next_update or deferred:
+                deferred = update(now, verify_budget_s).verifications_deferred > 0
                 answer()
                 next_update = max(next_update + update_period_s, time.perf_counter() - t0)
                 bar.set_postfix(update_s=f"{updates[-1]['update_s']:.2f}", rss=f"{updates[-1]['rss_mb']:.0f}MB")
@@ -330,6 +341,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     return {
         "preset": data.preset, "seed": data.seed, "segments": len(data.names), "km": round(km, 2),
         "keyframes": data.num_keyframes, "keyframes_held": held, "robots": robots, "order_seed": order_seed,
+        "verify_budget_s": verify_budget_s,
+        "verifications_deferred": sum(u["deferred"] for u in updates),
         "mode": (f"live, x{rate:g}, every {update_period_s:g} s" if live_rate else
                  f"every {update_every} keyframes" if update_every else "one after all keyframes (offline)"),
         "overlaps": {k: ev["overlaps"][k] for k in ("precision", "recall", "false_positives", "missed")},
@@ -342,6 +355,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         "clusters_joining_unrelated": sum(not any(set(c) <= set(e) for e in ev["clusters_expected"])
                                           for c in outputs.clusters),
         "clusters_ate": ev["clusters_ate"], "segments_before_merging": ev["segments_before_merging"],
+        "overlap_misalignment": ev["overlap_misalignment"],
         "updates": updates, "update_s": _percentiles([u["update_s"] for u in updates]),
         "update_s_by_1000": {f"{b * 1000}-{b * 1000 + 999}": _percentiles(v) for b, v in sorted(bins.items())},
         "update_s_at_20000_plus": _percentiles(late),
@@ -371,6 +385,15 @@ def max_cluster_ate(res: dict[str, Any]) -> float:
     return max((c["ate_rmse_m"] for c in res["clusters_ate"].values() if len(c["segments"]) > 1), default=0.0)
 
 
+def _misalignment(res: dict[str, Any]) -> str:
+    """automerge_core.eval.metrics.overlap_misalignment over the run's merged overlaps."""
+    med = np.array([r["median_m"] for r in res.get("overlap_misalignment", [])])
+    if not len(med):
+        return "no merged overlap"
+    return (f"median {np.median(med):.2f} m, p95 {np.percentile(med, 95):.2f} m, max {med.max():.2f} m over "
+            f"{len(med)} overlaps; {(med > 1).sum()} over 1 m, {(med > 3).sum()} over 3 m")
+
+
 def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
     ov = res["overlaps"]
     multi = [c for c in res["clusters_ate"].values() if len(c["segments"]) > 1]
@@ -378,7 +401,9 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
     rows = [
         ("scenario", f"{res['preset']} seed {res['seed']}: {res['segments']} segments, {res['km']} km, "
                      f"{res['keyframes']} keyframes, {res['robots']} robots, order seed {res['order_seed']}"),
-        ("updates", f"{res['mode']}: {res['update_s']['n']} updates"),
+        ("updates", f"{res['mode']}: {res['update_s']['n']} updates; registration budget "
+                    + (f"{res['verify_budget_s']:g} s per update ({res['verifications_deferred']} deferred in all)"
+                       if res.get("verify_budget_s") else "none")),
         ("overlap precision / recall (>= 50 m)", f"{ov['precision']:.3f} / {ov['recall']:.3f} of "
                                                  f"{res['true_overlaps_50m']} (false {len(ov['false_positives'])},"
                                                  f" missed {len(ov['missed'])})"),
@@ -387,6 +412,7 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
             " ({:.1f} / {:.1f} / {:.1f} m min / median / max)".format(
                 *np.percentile([w["error_m"] for w in res["wrong_merges"]], [0, 50, 100]))
             if res["wrong_merges"] else "")),
+        ("misalignment where two merged segments share a road (overlaps >= 50 m)", _misalignment(res)),
         ("clusters expected / found", f"{len(res['clusters_expected'])} / {len(res['clusters_found'])} "
                                       f"({'match' if res['clusters_match'] else 'DIFFERENT'})"),
         ("merged keyframe ATE (clusters of >= 2)",
@@ -590,6 +616,9 @@ def main() -> int:
     ap.add_argument("--live-rate", action="store_true", help="keyframes at the fleet's real-time rate (wall clock)")
     ap.add_argument("--rate", type=float, default=1.0, help="--live-rate: fleet seconds per wall second")
     ap.add_argument("--update-period-s", type=float, default=1.0, help="--live-rate: update period (wall)")
+    ap.add_argument("--verify-budget-s", type=float, default=None,
+                    help="registration budget per update but the final ones (default: config/server.yaml's "
+                         "update_verify_budget_s with --live-rate, else 0 = none)")
     ap.add_argument("--profile-at", type=int, default=0, help="cProfile the first update at this many keyframes")
     ap.add_argument("--compare-full", type=Path, default=None,
                     help="report.json of the full pipeline on the same preset/seed (automerge merge --ground-truth)")
@@ -610,9 +639,15 @@ def main() -> int:
           f"generation {data.generation_s:.0f} s", flush=True)
     if args.generate_only:
         return 0
+    from automerge_core.node_config import load_node_parameters
+
+    server_config, server_node_config = load_node_parameters(ROOT / "config" / "server.yaml", "automerge_server")
+    budget_s = args.verify_budget_s
+    if budget_s is None:
+        budget_s = server_node_config.update_verify_budget_s if args.live_rate else 0.0
     res = run_city(data, robots=args.robots, order_seed=args.order_seed, update_every=args.update_every,
                    live_rate=args.live_rate, rate=args.rate, update_period_s=args.update_period_s,
-                   profile_at=args.profile_at,
+                   profile_at=args.profile_at, verify_budget_s=budget_s, server_config=server_config,
                    progress_file=args.work / ("city_scale" + ("_live" if args.live_rate else "") + "_progress.json"))
     res["total_s"] = time.perf_counter() - t0
     res["command"] = " ".join(sys.argv)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_precision_recall, rigid_align,
-                                         wrong_merges, wrong_merges_from_poses)
+from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_misalignment, overlap_precision_recall,
+                                         rigid_align, wrong_merges, wrong_merges_from_poses)
 from automerge_core.eval.evaluate import clusters_match
 from automerge_core.geometry import make_T, rot_z
 
@@ -64,6 +64,39 @@ def test_wrong_merge_from_poses_ignores_a_common_rigid_offset():
     est["b"] = make_T(None, [6.0, 0, 0])[None] @ est["b"]  # b misplaced by 6 m
     (bad,) = wrong_merges_from_poses([["a", "b"]], est, gt)
     assert bad["segment"] == "b" and bad["error_m"] == pytest.approx(6.0)
+
+
+def _poses(xy: np.ndarray) -> np.ndarray:
+    return np.array([make_T(None, [x, y, 0.0]) for x, y in xy])
+
+
+def test_overlap_misalignment_is_local_to_the_shared_road():
+    # a: 1 km north, then 1 km east; b drives a's last 100 m (1 m across the road, 2.5 m along)
+    steps = 5.0 * np.arange(200)
+    gt = {"a": _poses(np.r_[np.c_[0 * steps, steps], np.c_[steps, 0 * steps + 1000.0]]),
+          "b": _poses(np.c_[897.5 + steps[:20], 0 * steps[:20] + 1001.0])}
+    overlap = [{"a": "a", "b": "b", "length_m": 100.0}]
+    T = make_T(rot_z(0.7), [40, -3, 2])  # the cluster in its own map frame: fine
+    est = {s: T[None] @ gt[s] for s in gt}
+    (rec,) = overlap_misalignment([["a", "b"]], est, gt, overlap)
+    assert rec["pairs"] >= 19 and rec["max_m"] < 1e-6
+    # a bent by 0.3 deg (pitch drift) away from where b sees it: its fit is 3.8 m off b's
+    # over its 2 km (wrong_merges_from_poses with b as the anchor flags it), but the shared
+    # road is where both put it
+    tilt = np.eye(4)
+    c, s_ = np.cos(np.radians(0.3)), np.sin(np.radians(0.3))
+    tilt[[0, 0, 2, 2], [0, 2, 0, 2]] = [c, -s_, s_, c]
+    est_a = est["a"].copy()
+    est_a[-20:] = est["a"][-20:]  # the overlap's keyframes kept where b sees them...
+    est_a[:-20] = (est["a"][-20][None] @ tilt[None] @ np.linalg.inv(est["a"][-20])[None]) @ est["a"][:-20]
+    tilted = {"a": est_a, "b": est["b"]}  # ...the rest of a bent away from there
+    assert [w["segment"] for w in wrong_merges_from_poses([["b", "a"]], tilted, gt)] == ["a"]
+    assert overlap_misalignment([["a", "b"]], tilted, gt, overlap)[0]["median_m"] < 0.05
+    # b misplaced by 4 m along the road: its keyframes 4 m from a's where they overlap
+    est["b"] = make_T(None, [4.0, 0, 0])[None] @ est["b"]
+    (rec,) = overlap_misalignment([["a", "b"]], est, gt, overlap)
+    assert rec["median_m"] == pytest.approx(4.0, abs=0.05)
+    assert overlap_misalignment([["a"], ["b"]], est, gt, overlap) == []  # not merged: nothing to judge
 
 
 def test_clusters_match_counts_the_pieces_of_a_split_recording():

@@ -203,13 +203,13 @@ def _spy_on_graphs(monkeypatch, fixed_seen: list | None = None, groups_seen: lis
     seen: list[list] = []
     real = PoseGraphBackend.solve
 
-    def spy(self, anchor, odom, closures, init, fixed=None, groups=None, init_T_map_group=None):
+    def spy(self, anchor, odom, closures, init, fixed=None, groups=None, init_T_map_group=None, **kw):
         seen.append(list(closures))
         if fixed_seen is not None:
             fixed_seen.append(sorted(fixed or {}))
         if groups_seen is not None:
             groups_seen.append({g: sorted(m) for g, m in (groups or {}).items()})
-        return real(self, anchor, odom, closures, init, fixed, groups, init_T_map_group)
+        return real(self, anchor, odom, closures, init, fixed, groups, init_T_map_group, **kw)
 
     monkeypatch.setattr(PoseGraphBackend, "solve", spy)
     return seen

@@ -72,9 +72,24 @@ def test_tiny_merges_into_the_expected_clusters(tiny) -> None:
     assert res["clusters_match"], (res["clusters_found"], res["clusters_expected"])
     assert sorted(map(sorted, res["clusters_found"])) == [["seg_00", "seg_01", "seg_02"], ["seg_03"]]
     assert not res["wrong_merges"] and res["clusters_joining_unrelated"] == 0
+    assert res["overlap_misalignment"] and max(r["median_m"] for r in res["overlap_misalignment"]) < 1.0
     assert res["overlaps"]["precision"] == 1.0 and res["overlaps"]["recall"] == 1.0
     assert bench.max_cluster_ate(res) < 1.0
     assert res["keyframes_held"] == data.num_keyframes
     assert res["geometry_messages"] > 0 and all(v > 0 for v in res["robot_kb_per_km"].values())
     table = bench.markdown(res)
     assert "| overlap precision / recall (>= 50 m) | 1.000 / 1.000" in table
+
+
+def test_a_budgeted_stream_ends_with_the_one_shot_result(tiny) -> None:
+    """Live updates with a registration budget (as the server node's) defer verifications;
+    the final, unbudgeted updates leave the same overlaps, clusters and merged poses as one
+    update after all keyframes (the offline merge)."""
+    bench, _, data = tiny
+    live = bench.run_city(data, robots=2, order_seed=3, update_every=10, verify_budget_s=1e-4, progress=False)
+    once = bench.run_city(data, robots=2, order_seed=3, update_every=0, progress=False)
+    assert live["verifications_deferred"] > 0  # the budget did bind
+    assert sorted(map(sorted, live["clusters_found"])) == sorted(map(sorted, once["clusters_found"]))
+    pairs = lambda r: sorted((o["a"], o["b"]) for o in r["overlap_records"] if o.get("accepted"))  # noqa: E731
+    assert pairs(live) == pairs(once) and pairs(once)
+    assert live["clusters_ate"] == once["clusters_ate"]

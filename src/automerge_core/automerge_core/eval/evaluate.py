@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 
 from automerge_core.server.clustering import connected_components
-from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_precision_recall, rigid_align,
-                                         wrong_merges_from_poses)
+from automerge_core.eval.metrics import (ate_rmse, cluster_ate, overlap_misalignment, overlap_precision_recall,
+                                         rigid_align, wrong_merges_from_poses)
 from automerge_core.eval.report import MergeOutputs
 from automerge_core.io.tum import read_tum
 from automerge_core.link.segment_ids import agent_of
@@ -84,6 +84,15 @@ def evaluate_outputs(outputs: MergeOutputs, gt: Any) -> dict[str, Any]:
     # simulator's first-scan frames, so T_world_odom comparisons would blame the odometry.
     result["wrong_merges"] = wrong_merges_from_poses(clusters, poses_map, poses_world)
     result["no_wrong_merge"] = not result["wrong_merges"]
+    # Local to where robots drive the same road: what doubles the walls of the merged map.
+    # A recording split by its agent ("seg", "seg#1"): every pair of pieces of the two.
+    pieces: dict[str, list[str]] = {}
+    for s in poses_map:
+        pieces.setdefault(_base(s), []).append(s)
+    result["overlap_misalignment"] = overlap_misalignment(
+        clusters, poses_map, poses_world,
+        [{**o, "a": pa, "b": pb} for o in gt.overlaps
+         for pa in pieces.get(o["a"], []) for pb in pieces.get(o["b"], [])])
     result["_gt_in_map"] = _ground_truth_in_map(clusters, poses_map, poses_world)
     return result
 

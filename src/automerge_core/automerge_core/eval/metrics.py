@@ -17,7 +17,7 @@ from automerge_core.server.backend import fit_T_map_odom
 from automerge_core.geometry import inv_T
 
 __all__ = ["rigid_align", "ate_rmse", "cluster_ate", "overlap_precision_recall", "wrong_merges",
-           "wrong_merges_from_poses"]
+           "wrong_merges_from_poses", "overlap_misalignment"]
 
 
 def rigid_align(src: np.ndarray, dst: np.ndarray) -> np.ndarray:
@@ -130,6 +130,53 @@ def wrong_merges_from_poses(clusters: list[list[str]], poses_map: Mapping[str, n
             if err > tolerance_m:
                 bad.append({"cluster": c, "segment": s, "anchor": members[0], "error_m": err})
     return bad
+
+
+def overlap_misalignment(clusters: list[list[str]], poses_map: Mapping[str, np.ndarray],
+                         poses_world: Mapping[str, np.ndarray], overlaps: Iterable[Mapping], *,
+                         min_length_m: float = 50.0, near_m: float = 5.0) -> list[dict]:
+    """How far apart the map puts two segments where they drive the same road [m].
+
+    For every true overlap of ``min_length_m`` or more whose two segments share a cluster:
+    each keyframe i of ``a`` paired with the keyframe j of ``b`` nearest to it in truth
+    (within ``near_m``), the error is ||(p_a,i - p_b,j)_map - R (p_a,i - p_b,j)_world||,
+    R the rotation of the cluster's one rigid fit (world -> map). The true offset is a few
+    metres at most, so R's error hardly counts: this is the doubled wall a user would see
+    in the merged map, local to the overlap, free of the lever arm that makes
+    wrong_merges_from_poses (a segment's fit against its anchor's, compared kilometres
+    away) sensitive to either segment's tilt drift. Returns one record per overlap:
+    {"a", "b", "length_m", "pairs", "median_m", "max_m"}.
+    """
+    cluster_of = {s: k for k, members in enumerate(clusters) for s in members}
+    R_map_world: dict[int, np.ndarray] = {}
+    for k, members in enumerate(clusters):
+        members = [s for s in members if s in poses_map]
+        if len(members) < 2:
+            continue
+        est = np.concatenate([np.asarray(poses_map[s])[:, :3, 3] for s in members])
+        ref = np.concatenate([np.asarray(poses_world[s])[:, :3, 3] for s in members])
+        R_map_world[k] = rigid_align(ref, est)[:3, :3]
+    from scipy.spatial import cKDTree
+
+    out = []
+    for o in overlaps:
+        a, b = str(o["a"]), str(o["b"])
+        if float(o["length_m"]) < min_length_m or a not in cluster_of or cluster_of.get(b) != cluster_of[a]:
+            continue
+        R = R_map_world.get(cluster_of[a])
+        if R is None:
+            continue
+        pa_w, pb_w = np.asarray(poses_world[a])[:, :3, 3], np.asarray(poses_world[b])[:, :3, 3]
+        pa_m, pb_m = np.asarray(poses_map[a])[:, :3, 3], np.asarray(poses_map[b])[:, :3, 3]
+        dist, j = cKDTree(pb_w).query(pa_w, distance_upper_bound=near_m)
+        i = np.flatnonzero(np.isfinite(dist))
+        if not len(i):
+            continue
+        j = j[i]
+        err = np.linalg.norm((pa_m[i] - pb_m[j]) - (pa_w[i] - pb_w[j]) @ R.T, axis=1)
+        out.append({"a": a, "b": b, "length_m": round(float(o["length_m"]), 1), "pairs": int(len(i)),
+                    "median_m": round(float(np.median(err)), 3), "max_m": round(float(err.max()), 3)})
+    return out
 
 
 def max_tum_difference_m(run_a: Path | str, run_b: Path | str, folder: str = "trajectories") -> float:

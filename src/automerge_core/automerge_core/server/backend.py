@@ -9,7 +9,8 @@ its odometry pose.
 
 Incremental: a cluster's iSAM2 is kept between calls; when only keyframes and
 closures were added (same segments), only the new factors are given to
-iSAM2. When membership changes (a merge, or a merge undone), the cluster is
+iSAM2, and with ``remove_incrementally`` (a live update's) closures that left are
+removed from it by their factor indices. When membership changes (a merge, or a merge undone), the cluster is
 rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
 cluster's spanning tree of overlaps), iterated ``rebuild_iterations`` times
 (Gauss-Newton steps with relinearization, QR factorization).
@@ -169,6 +170,7 @@ class _State:
         self.slots: dict[str, int] = {}
         self.n: dict[str, int] = {}
         self.closures: set[tuple[str, int, str, int]] = set()
+        self.factor_of: dict[tuple[str, int, str, int], int] = {}  # closure key -> its iSAM2 factor index
         self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
         self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
         self.group_slots: dict[str, int] = {}
@@ -212,7 +214,8 @@ class PoseGraphBackend:
               init_T_map_odom: dict[str, np.ndarray],
               fixed: dict[str, np.ndarray] | None = None,
               groups: dict[str, dict[str, np.ndarray]] | None = None,
-              init_T_map_group: dict[str, np.ndarray] | None = None) -> ClusterSolution:
+              init_T_map_group: dict[str, np.ndarray] | None = None, *,
+              remove_incrementally: bool = False) -> ClusterSolution:
         """Optimize the cluster whose segments are ``odom``'s keys (plus ``fixed``'s and
         ``groups``').
 
@@ -227,6 +230,11 @@ class PoseGraphBackend:
         anchor's first keyframe carries the gauge, so the anchor must then be free.
         While the cluster stays incremental, a closure already in the graph (same
         keyframe pair) keeps its first measurement; a rebuild uses the current ones.
+        A closure that was in the graph and is not in ``closures`` (its overlap was
+        contradicted) forces a rebuild, unless ``remove_incrementally``: then iSAM2 removes
+        its factor (a live update's consistency rounds drop and restore overlaps every
+        update, and a rebuild costs about 0.2 ms per pose against milliseconds for the
+        incremental step), as long as every segment stays tied to the gauge.
         """
         import gtsam
 
@@ -245,7 +253,9 @@ class PoseGraphBackend:
         incremental = (
             st is not None and set(st.slots) == set(odom) and st.fixed == fixed_n
             and st.groups == groups_n
-            and all(len(odom[s]) >= st.n[s] for s in odom) and st.closures <= keys
+            and all(len(odom[s]) >= st.n[s] for s in odom)
+            and (st.closures <= keys or (remove_incrementally and st.closures - keys <= st.factor_of.keys()
+                                         and not _ungauged(anchor, odom, graph_closures, fixed, group_of)))
         )
         odom_noise, base_noise, prior_noise, robust = self._noises()
         closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
@@ -312,13 +322,20 @@ class PoseGraphBackend:
                     prev = prev @ rel
                     values.insert(self._key(slot, i), gtsam.Pose3(prev))
                 st.n[s] = len(T)
+            added: list[tuple[int, tuple[str, int, str, int]]] = []  # (graph position, closure key)
             for c in graph_closures:
                 if c.key() in st.closures:
                     continue
+                added.append((graph.size(), c.key()))
                 add_closure(graph, st, c)
                 st.closures.add(c.key())
-            if graph.size() > 0:
-                st.isam.update(graph, values)
+            removed = sorted(st.closures - keys)
+            remove_indices = [st.factor_of.pop(k) for k in removed]
+            st.closures -= set(removed)
+            if graph.size() > 0 or remove_indices:
+                res = st.isam.update(graph, values, remove_indices)
+                new_indices = res.getNewFactorsIndices()
+                st.factor_of.update((key, int(new_indices[pos])) for pos, key in added)
                 for _ in range(self.config.isam_extra_updates):
                     st.isam.update()  # further relinearization steps after a loop closes
                 st.estimate = st.isam.calculateEstimate()
@@ -346,7 +363,9 @@ class PoseGraphBackend:
                     graph.add(gtsam.PriorFactorPose3(self._key(slot, 0), gtsam.Pose3(T[0]), prior_noise))
             for g in sorted(groups):
                 values.insert(self._group_key(st, g), gtsam.Pose3(init_T_map_group.get(g, np.eye(4))))
+            added = []
             for c in sorted(graph_closures, key=lambda c: c.key()):
+                added.append((graph.size(), c.key()))
                 add_closure(graph, st, c)
                 st.closures.add(c.key())
             for v in _ungauged(anchor, odom, graph_closures, fixed, group_of):  # (only a caller's slip)
@@ -361,7 +380,8 @@ class PoseGraphBackend:
             # ill-conditioned for Cholesky (GTSAM's IndeterminateSystemException)
             ip.setFactorization("QR")
             st.isam = gtsam.ISAM2(ip)
-            st.isam.update(graph, values)
+            new_indices = st.isam.update(graph, values).getNewFactorsIndices()
+            st.factor_of = {key: int(new_indices[pos]) for pos, key in added}
             for _ in range(self.config.rebuild_iterations - 1):
                 if st.isam.update().getVariablesRelinearized() == 0:
                     break  # converged: the next incremental update starts from a settled tree

@@ -91,9 +91,11 @@ class ClusterGraphs:
         return s.T[: s.n]
 
     def solve(self, clusters: list[list[str]], live: list[int], candidates: list[Candidate],
-              links: dict[int, LinkEdge] | None = None) -> GraphSolution:
+              links: dict[int, LinkEdge] | None = None, *, remove_incrementally: bool = False) -> GraphSolution:
         """Pose graphs of the clusters from the ``live`` candidates (accepted, not contradicted)
-        and the live segment links (index -> link)."""
+        and the live segment links (index -> link). ``remove_incrementally``: closures of
+        overlaps that left are taken out of a cluster's iSAM2 instead of rebuilding it
+        (PoseGraphBackend.solve)."""
         T_map_odom: dict[str, np.ndarray] = {}
         frozen_out: Frozen = {}
         poses: dict[str, np.ndarray] = {}
@@ -119,7 +121,7 @@ class ClusterGraphs:
             anchors.add(members[0])
             edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster.get(c, [])]
             self._solve_cluster(members, edges, T_map_odom, poses, residuals, frozen_out,
-                                links_of.get(c, {}), link_residuals)
+                                links_of.get(c, {}), link_residuals, remove_incrementally)
         self.backend.keep_only(anchors)
         return GraphSolution(T_map_odom, poses, residuals, frozen_out, link_residuals)
 
@@ -130,7 +132,8 @@ class ClusterGraphs:
 
     def _solve_cluster(self, members: list[str], edges: list[_Edge], T_map_odom: dict[str, np.ndarray],
                        poses: dict[str, np.ndarray], residuals: dict[int, float], frozen_out: Frozen,
-                       links: dict[int, LinkEdge], link_residuals: dict[int, float]) -> None:
+                       links: dict[int, LinkEdge], link_residuals: dict[int, float],
+                       remove_incrementally: bool = False) -> None:
         anchor = members[0]
         init, tree = _spanning_tree(anchor, members, edges, self.clustering, list(links.values()))
         in_graph = _graph_edges(edges, tree, self.max_graph_overlaps_per_segment, self.clustering)
@@ -164,7 +167,7 @@ class ClusterGraphs:
         factors += link_factors.values()
         sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in own.items()},
                                  {f: {s: P for s, (_, P) in segs.items()} for f, segs in others.items()},
-                                 init_group)
+                                 init_group, remove_incrementally=remove_incrementally)
         T_map_odom.update(sol.T_map_odom)
         held = dict(own)
         for frame, segs in others.items():  # re-expressed in this cluster's frame

@@ -38,6 +38,7 @@ order, so the final clusters do not depend on the arrival order.
 
 from __future__ import annotations
 
+import functools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -385,7 +386,11 @@ class MergeServer:
             hypotheses alone and are cached, so once an update defers nothing its result is
             that of an unlimited one (nothing is forgotten while something is deferred).
             With a budget, overlaps that are still growing wait for ``reverify_growth``
-            more matches between two verifications (``result.verifications_waiting``).
+            more matches between two verifications (``result.verifications_waiting``), and
+            the consistency rounds take the closures of a contradicted overlap out of its
+            cluster's iSAM2 instead of rebuilding the cluster (``remove_incrementally``,
+            automerge_core.server.backend), which at city scale was most of a live update.
+            An unbudgeted update rebuilds, as the one-shot merge does.
         """
         if verify_budget_s < 0:
             raise ValueError(f"verify_budget_s must be >= 0, not {verify_budget_s}")
@@ -399,14 +404,15 @@ class MergeServer:
         self.verifier.released = set()
         candidates = self._verify_hypotheses()
         clock.lap("verify")
-        consensus = self._consistency_rounds(segs, candidates)
+        live = verify_budget_s > 0
+        consensus = self._consistency_rounds(segs, candidates, live)
         clock.lap("consistency")
         released = self._released_by_loop(candidates, consensus)
         if released:  # verify them (their sub-maps, ICP) and settle the clusters again
             self.verifier.released = released
             candidates = self._verify_hypotheses()
             clock.lap("verify")
-            consensus = self._consistency_rounds(segs, candidates)
+            consensus = self._consistency_rounds(segs, candidates, live)
             clock.lap("consistency")
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
         self._settle_segments()
@@ -539,11 +545,13 @@ class MergeServer:
                 out.append(LinkEdge(ln.from_segment, seg, ln.T_prev_odom, ln.sigmas))
         return out
 
-    def _consistency_rounds(self, segs: list[str], candidates: list[Candidate]) -> Consensus:
-        """Step 3: weights, clusters, pose graphs and contradictions (automerge_core.server.consistency)."""
+    def _consistency_rounds(self, segs: list[str], candidates: list[Candidate], live: bool = False) -> Consensus:
+        """Step 3: weights, clusters, pose graphs and contradictions (automerge_core.server.consistency).
+        ``live``: a budgeted update's, whose graphs drop closures incrementally."""
         cfg = self.config
         self._link_edges = self._links(segs)
-        return consistency_rounds(segs, candidates, self.graphs.solve, cfg.clustering,
+        solve = functools.partial(self.graphs.solve, remove_incrementally=live)
+        return consistency_rounds(segs, candidates, solve, cfg.clustering,
                                   tolerance_m=cfg.consistency_tolerance_m, max_rounds=cfg.max_consistency_rounds,
                                   ambiguity_ratio=cfg.ambiguity_ratio, links=self._link_edges)
 
