@@ -218,7 +218,7 @@ def _percentiles(v: list[float]) -> dict[str, float]:
 def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_every: int = 200,
              live_rate: bool = False, rate: float = 1.0, update_period_s: float = 1.0, profile_at: int = 0,
              progress: bool = True, server_config: Any = None, progress_file: Path | None = None,
-             verify_budget_s: float = 0.0) -> dict[str, Any]:
+             verify_budget_s: float = 0.0, store_path: Path | None = None) -> dict[str, Any]:
     """Stream ``data`` through a MergeServer as the fleet delivers it and score the result
     (see the module docstring). Returns the figures (JSON-able). ``progress_file``: the
     updates so far are written there after every update (what a run cut short leaves).
@@ -226,7 +226,9 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     (MergeServer.update(verify_budget_s); 0: none), as the server node's
     update_verify_budget_s; what an update defers is taken up by the next, at once in
     ``live_rate`` mode, as the node does at its next tick. The final updates are unbudgeted,
-    so the result is the one-shot merge's."""
+    so the result is the one-shot merge's. ``store_path``: the server's SQLite store (a new
+    one: the file is removed first), as a deployed server's ``store_path``; the sub-maps
+    it receives then live on disk, not in its RSS. None: in memory."""
     from tqdm import tqdm
 
     from automerge_core.eval.evaluate import evaluate_outputs
@@ -237,7 +239,10 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
 
     wire = AgentNodeConfig().wire
     events, robot_of = fleet_schedule(data, robots, order_seed)
-    server = MergeServer(server_config or ServerConfig())
+    if store_path is not None:
+        for suffix in ("", "-wal", "-shm"):
+            Path(f"{store_path}{suffix}").unlink(missing_ok=True)
+    server = MergeServer(server_config or ServerConfig(), store_path=store_path)
     bytes_in: dict[str, dict[str, int]] = {n: {"descriptor": 0, "geometry": 0, "geometry_messages": 0}
                                            for n in data.names}
     updates: list[dict[str, float]] = []
@@ -338,10 +343,18 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     robot_kb_per_km = {r: d["bytes"] / 1000 / max(d["m"] / 1000, 1e-9) for r, d in sorted(per_robot.items())}
     km = data.length_m / 1000
     late = [u["update_s"] for u in updates if u["keyframes"] >= 20000]
+    sys.path.insert(0, str(HERE))
+    from bench_server_memory import array_bytes_per_keyframe, slope_per_1000
+
+    # RSS growth past a quarter of the keyframes against what the keyframes' own arrays take
+    # (issue 23's memory target: 2 times or less, sub-maps on disk not counted)
+    grown = [u for u in updates if u["keyframes"] >= 0.25 * held]
+    growth = slope_per_1000([u["keyframes"] for u in grown], [u["rss_mb"] for u in grown])
+    own = array_bytes_per_keyframe(int(next(iter(data.segments.values())).descriptors.shape[1])) * 1000 / 1e6
     return {
         "preset": data.preset, "seed": data.seed, "segments": len(data.names), "km": round(km, 2),
         "keyframes": data.num_keyframes, "keyframes_held": held, "robots": robots, "order_seed": order_seed,
-        "verify_budget_s": verify_budget_s,
+        "verify_budget_s": verify_budget_s, "store": str(store_path) if store_path is not None else "in memory",
         "verifications_deferred": sum(u["deferred"] for u in updates),
         "mode": (f"live, x{rate:g}, every {update_period_s:g} s" if live_rate else
                  f"every {update_every} keyframes" if update_every else "one after all keyframes (offline)"),
@@ -360,6 +373,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         "update_s_by_1000": {f"{b * 1000}-{b * 1000 + 999}": _percentiles(v) for b, v in sorted(bins.items())},
         "update_s_at_20000_plus": _percentiles(late),
         "rss_mb_start": rss_start, "rss_mb_final": rss_mb(),
+        "rss_growth_mb_per_1000": growth, "own_arrays_mb_per_1000": own,
         "rss_mb_peak": max((u["rss_mb"] for u in updates), default=float("nan")),
         "bytes_received": bytes_in, "robot_kb_per_km": robot_kb_per_km,
         "descriptor_kb_per_km": sum(b["descriptor"] for b in bytes_in.values()) / 1000 / max(km, 1e-9),
@@ -422,7 +436,12 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("update time p95 at >= 20,000 keyframes", "{p95:.3f} s ({n} updates)".format(**res["update_s_at_20000_plus"])
          if res["update_s_at_20000_plus"]["n"] else "not reached"),
         ("RSS before the merge / peak / final",
-         f"{res['rss_mb_start']:.0f} / {res['rss_mb_peak']:.0f} / {res['rss_mb_final']:.0f} MiB"),
+         f"{res['rss_mb_start']:.0f} / {res['rss_mb_peak']:.0f} / {res['rss_mb_final']:.0f} MiB (store: "
+         f"{'in memory, the sub-maps included' if res.get('store', 'in memory') == 'in memory' else 'on disk'})"),
+        ("RSS growth per 1,000 keyframes (past a quarter of them)",
+         f"{res['rss_growth_mb_per_1000']:.2f} MB: {res['rss_growth_mb_per_1000'] / res['own_arrays_mb_per_1000']:.1f} "
+         f"times the keyframes' own arrays ({res['own_arrays_mb_per_1000']:.2f} MB)"
+         if "rss_growth_mb_per_1000" in res else "-"),
         ("bytes per robot per km", f"{min(rk):.0f}-{max(rk):.0f} kB/km (median {np.median(rk):.0f}); descriptors "
                                    f"{res['descriptor_kb_per_km']:.0f}, geometry {res['geometry_kb_per_km']:.0f} kB/km "
                                    f"({res['geometry_messages']} sub-maps)" if rk else "-"),
@@ -619,6 +638,9 @@ def main() -> int:
     ap.add_argument("--verify-budget-s", type=float, default=None,
                     help="registration budget per update but the final ones (default: config/server.yaml's "
                          "update_verify_budget_s with --live-rate, else 0 = none)")
+    ap.add_argument("--store", default="WORK/server.sqlite",
+                    help="the server's SQLite store, made afresh (sub-maps on disk, as a deployed server's "
+                         "store_path); '': in memory, the sub-maps in its RSS")
     ap.add_argument("--profile-at", type=int, default=0, help="cProfile the first update at this many keyframes")
     ap.add_argument("--compare-full", type=Path, default=None,
                     help="report.json of the full pipeline on the same preset/seed (automerge merge --ground-truth)")
@@ -648,6 +670,7 @@ def main() -> int:
     res = run_city(data, robots=args.robots, order_seed=args.order_seed, update_every=args.update_every,
                    live_rate=args.live_rate, rate=args.rate, update_period_s=args.update_period_s,
                    profile_at=args.profile_at, verify_budget_s=budget_s, server_config=server_config,
+                   store_path=Path(args.store.replace("WORK", str(args.work))) if args.store else None,
                    progress_file=args.work / ("city_scale" + ("_live" if args.live_rate else "") + "_progress.json"))
     res["total_s"] = time.perf_counter() - t0
     res["command"] = " ".join(sys.argv)

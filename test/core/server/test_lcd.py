@@ -45,6 +45,43 @@ def test_incremental_growth_equals_one_shot():
         np.testing.assert_array_equal(inc.state[d].col_arg, one.state[d].col_arg)
 
 
+def test_hypotheses_are_reused_only_while_their_candidates_stay(monkeypatch):
+    """A growing pair's hypotheses at every step equal those recomputed from its state
+    (zones and RANSAC run again), and a step that leaves a direction's candidates as they
+    were does not run them again."""
+    segs = scenario()
+    A, pa, da = _arrays(segs["A"])
+    B, pb, db = _arrays(segs["B"])
+    calls: list[PairMatcher] = []
+    real = PairMatcher._direction_hypothesis
+
+    def spy(self, direction, *args):
+        calls.append(self)
+        return real(self, direction, *args)
+
+    monkeypatch.setattr(PairMatcher, "_direction_hypothesis", spy)
+    inc = PairMatcher("A", "B", LcdConfig())
+    n = len(A)
+    steps = list(range(n // 2, n + 1, 3)) + [n, n]
+    for k, na in enumerate(steps):
+        before = sum(c is inc for c in calls)
+        inc.grow(A[:na], B)
+        got = inc.hypotheses(pa[:na], pb, da[:na], db)
+        cached = inc._last_hypothesis
+        inc._last_hypothesis = {}  # the same state, nothing to reuse
+        want = inc.hypotheses(pa[:na], pb, da[:na], db)
+        inc._last_hypothesis = cached
+        assert [h.direction for h in got] == [h.direction for h in want]
+        for g, w in zip(got, want):
+            for k in ("idx_a", "idx_b", "costs", "zones"):
+                np.testing.assert_array_equal(getattr(g, k), getattr(w, k))
+            assert (g.length_m, g.feature_distance, g.num_candidates) == (w.length_m, w.feature_distance,
+                                                                          w.num_candidates)
+        if k == len(steps) - 1:  # nothing new since the step before: both directions reused
+            assert sum(c is inc for c in calls) == before + 2  # (the 2: the recomputation's)
+    assert sum(c is inc for c in calls) < 2 * 2 * len(steps)  # recomputed 2 a step: some were reused
+
+
 @pytest.mark.parametrize("other,direction", [("B", "same"), ("C", "reverse")])
 def test_overlap_found_in_the_right_direction(other, direction):
     segs = scenario()

@@ -35,6 +35,7 @@ large and long enough; geometry (registration) verifies it later.
 
 from __future__ import annotations
 
+import hashlib
 import logging
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -354,6 +355,8 @@ class PairMatcher:
         self.cost_sum = 0.0  # sum, sum of squares and count of every sequence cost computed
         self.cost_sq_sum = 0.0  # (both directions): the pair's cost distribution
         self.cost_count = 0
+        # direction -> (a digest of its last hypothesis's inputs, that hypothesis or None)
+        self._last_hypothesis: dict[str, tuple[bytes, OverlapHypothesis | None]] = {}
 
     def _compute(self, A: np.ndarray, B: np.ndarray, rows: tuple[int, int], cols: tuple[int, int]) -> None:
         """Sequence costs for window centres rows x cols (both ranges valid).
@@ -440,41 +443,62 @@ class PairMatcher:
 
     def hypotheses(self, pos_a: np.ndarray, pos_b: np.ndarray, dist_a: np.ndarray,
                    dist_b: np.ndarray) -> list[OverlapHypothesis]:
-        """Zones + RANSAC per direction; positions (n, 3) and path lengths (n,) per segment."""
-        cfg = self.config
+        """Zones + RANSAC per direction; positions (n, 3) and path lengths (n,) per segment.
+
+        A direction's hypothesis is a function of its candidates and of their keyframes'
+        positions and path lengths, which never change once received: when all of them
+        equal the previous call's (a 128-bit digest of them), its result is reused. A growing segment's pairs mostly
+        keep their candidates from one live update to the next, and RANSAC over up to
+        ``max_candidates`` matches is what sequence matching spent its time on."""
         out: list[OverlapHypothesis] = []
         for direction in DIRECTIONS:
             ia, ib, cost = self.candidates(direction)
-            n_cand = len(ia)
-            if n_cand < cfg.min_inliers:
-                continue
-            labels, centres = kmeans_1d(cost, cfg.num_zones)
-            keep_zones = [0]
-            for z in range(1, len(centres)):
-                if centres[z] <= cfg.max_zone_ratio * centres[0] + 0.02:
-                    keep_zones.append(z)
-                else:
-                    break
-            sel = np.isin(labels, keep_zones)
-            ia, ib, cost, zone = ia[sel], ib[sel], cost[sel], labels[sel]
-            if len(ia) > cfg.max_candidates:
-                order = np.lexsort((ia, cost))[: cfg.max_candidates]
-                ia, ib, cost, zone = ia[order], ib[order], cost[order], zone[order]
-            members = ransac_edge_consistency(pos_a[ia], pos_b[ib], cfg)
-            if len(members) < cfg.min_inliers:
-                continue
-            order = np.lexsort((ib[members], ia[members]))
-            members = members[order]
-            ia, ib, cost, zone = ia[members], ib[members], cost[members], zone[members]
-            length = float(min(np.ptp(dist_a[ia]), np.ptp(dist_b[ib])))
-            if length < cfg.min_overlap_m:
-                continue
-            # held compactly (13 instead of 32 bytes a match; the server holds every pair's):
-            # the costs are float32 sums, so float32 keeps them exactly
-            out.append(OverlapHypothesis(self.seg_a, self.seg_b, direction, ia.astype(np.int32),
-                                         ib.astype(np.int32), cost.astype(np.float32), length,
-                                         float(cost.mean()), n_cand, zone.astype(np.int16)))
+            digest = hashlib.blake2b(b"".join(np.ascontiguousarray(x).tobytes() for x in (
+                ia, ib, cost, pos_a[ia], pos_b[ib], dist_a[ia], dist_b[ib])), digest_size=16).digest()
+            last = self._last_hypothesis.get(direction)
+            if last is not None and last[0] == digest:
+                h = last[1]
+            else:
+                h = self._direction_hypothesis(direction, ia, ib, cost, pos_a, pos_b, dist_a, dist_b)
+                self._last_hypothesis[direction] = (digest, h)
+            if h is not None:
+                out.append(h)
         return out
+
+    def _direction_hypothesis(self, direction: str, ia: np.ndarray, ib: np.ndarray, cost: np.ndarray,
+                              pos_a: np.ndarray, pos_b: np.ndarray, dist_a: np.ndarray,
+                              dist_b: np.ndarray) -> OverlapHypothesis | None:
+        """The direction's zones + RANSAC over its candidates (None: no overlap)."""
+        cfg = self.config
+        n_cand = len(ia)
+        if n_cand < cfg.min_inliers:
+            return None
+        labels, centres = kmeans_1d(cost, cfg.num_zones)
+        keep_zones = [0]
+        for z in range(1, len(centres)):
+            if centres[z] <= cfg.max_zone_ratio * centres[0] + 0.02:
+                keep_zones.append(z)
+            else:
+                break
+        sel = np.isin(labels, keep_zones)
+        ia, ib, cost, zone = ia[sel], ib[sel], cost[sel], labels[sel]
+        if len(ia) > cfg.max_candidates:
+            order = np.lexsort((ia, cost))[: cfg.max_candidates]
+            ia, ib, cost, zone = ia[order], ib[order], cost[order], zone[order]
+        members = ransac_edge_consistency(pos_a[ia], pos_b[ib], cfg)
+        if len(members) < cfg.min_inliers:
+            return None
+        order = np.lexsort((ib[members], ia[members]))
+        members = members[order]
+        ia, ib, cost, zone = ia[members], ib[members], cost[members], zone[members]
+        length = float(min(np.ptp(dist_a[ia]), np.ptp(dist_b[ib])))
+        if length < cfg.min_overlap_m:
+            return None
+        # held compactly (13 instead of 32 bytes a match; the server holds every pair's):
+        # the costs are float32 sums, so float32 keeps them exactly
+        return OverlapHypothesis(self.seg_a, self.seg_b, direction, ia.astype(np.int32),
+                                 ib.astype(np.int32), cost.astype(np.float32), length,
+                                 float(cost.mean()), n_cand, zone.astype(np.int16))
 
     def difference_matrix(self, desc_a: np.ndarray, desc_b: np.ndarray) -> np.ndarray:
         """The full cosine difference matrix (for plots; O(na * nb) memory)."""
