@@ -91,7 +91,7 @@ def test_incremental_updates_match_a_batch_solve():
 
 def test_a_contradicted_closure_leaves_the_graph_incrementally_when_asked():
     """A live update's consistency rounds add an overlap's closures, find them contradicted
-    and solve without them: with remove_incrementally the iSAM2 drops their factors (no
+    and solve without them: with live the iSAM2 drops their factors (no
     rebuild) and lands where a rebuild without them does; without it, a rebuild."""
     A, B = _two_segments(drift=0.001)
     odom = {"A": _odom(A), "B": _odom(B)}
@@ -103,17 +103,17 @@ def test_a_contradicted_closure_leaves_the_graph_incrementally_when_asked():
     for remove, same_state in ((True, True), (False, False)):
         inc = PoseGraphBackend()
         inc.solve("A", odom, good, init)
-        with_bad = inc.solve("A", odom, good + bad, init, remove_incrementally=remove)
+        with_bad = inc.solve("A", odom, good + bad, init, live_update=remove)
         state = inc._states["A"]
         assert min(with_bad.residuals_m[c.key()] for c in bad) > 10.0  # the graph disagrees with them
-        sol = inc.solve("A", odom, good, init, remove_incrementally=remove)
+        sol = inc.solve("A", odom, good, init, live_update=remove)
         assert (inc._states["A"] is state) == same_state
         assert not {c.key() for c in bad} & inc._states["A"].closures
         for s in ("A", "B"):
             d = np.linalg.norm(sol.poses[s][:, :3, 3] - rebuilt.poses[s][:, :3, 3], axis=1)
             assert d.max() < 0.01, (remove, s, d.max())
         # and the kept closures' factor indices still name them: removing one more works
-        sol2 = inc.solve("A", odom, good[1:], init, remove_incrementally=remove)
+        sol2 = inc.solve("A", odom, good[1:], init, live_update=remove)
         assert good[0].key() not in sol2.residuals_m and len(inc._states["A"].factor_of) == len(good) - 1
 
 
@@ -124,7 +124,7 @@ def test_a_removal_that_would_leave_a_segment_floating_rebuilds():
     closures = _closures(A, B)
     inc.solve("A", odom, closures, {"B": _warm_start(A, B)})
     state = inc._states["A"]
-    inc.solve("A", odom, [], {"B": _warm_start(A, B)}, remove_incrementally=True)  # B tied to nothing
+    inc.solve("A", odom, [], {"B": _warm_start(A, B)}, live_update=True)  # B tied to nothing
     assert inc._states["A"] is not state
 
 

@@ -229,6 +229,39 @@ def test_a_contradicted_overlap_is_undone(offline, monkeypatch):
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
 
 
+def test_a_live_update_keeps_a_contradicted_overlap_out_of_the_graphs(offline, monkeypatch):
+    """The wrong overlap of the test above: once an update has found it contradicted, live
+    (budgeted) updates keep it out of every pose graph (on probation, judged by the poses)
+    instead of adding and dropping it again, with the same verdicts; an unbudgeted update
+    judges it afresh and agrees."""
+    segs, ref = offline
+    wrong = min(ref.weights, key=ref.weights.get)
+    _corrupt_registration(monkeypatch, wrong)
+    seen = _spy_on_graphs(monkeypatch)
+    srv = MergeServer(ServerConfig())
+    for kf in _all_keyframes(segs):
+        srv.add_keyframe(kf)
+    first = srv.update()
+
+    def status(r):
+        return {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
+
+    def wrong_in(closures) -> bool:
+        return any((f.seg_a, f.seg_b) == wrong for f in closures)
+
+    assert status(first)[wrong] == "contradicted" and any(wrong_in(c) for c in seen)
+    for _ in range(2):
+        seen.clear()
+        r = srv.update(verify_budget_s=60.0)
+        assert seen and not any(wrong_in(c) for c in seen)
+        assert status(r) == status(first) and r.clusters == first.clusters
+        for s in "BC":
+            assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
+    seen.clear()
+    once = srv.update()
+    assert any(wrong_in(c) for c in seen) and status(once) == status(first)
+
+
 def test_a_segment_whose_registrations_disagree_is_held_out(offline, monkeypatch):
     """The same 10 m error on A-B: A's kept placement (A-C) outweighs the rejected one by
     only ~10 %, B's (B-C) by ~50 %. Under an ambiguity ratio between the two, A is held

@@ -9,8 +9,9 @@ its odometry pose.
 
 Incremental: a cluster's iSAM2 is kept between calls; when only keyframes and
 closures were added (same segments), only the new factors are given to
-iSAM2, and with ``remove_incrementally`` (a live update's) closures that left are
-removed from it by their factor indices. When membership changes (a merge, or a merge undone), the cluster is
+iSAM2, and with ``live_update`` closures that left are
+removed from it by their factor indices (and its extra iterations stop once they
+relinearize nothing). When membership changes (a merge, or a merge undone), the cluster is
 rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
 cluster's spanning tree of overlaps), iterated ``rebuild_iterations`` times
 (Gauss-Newton steps with relinearization, QR factorization).
@@ -215,7 +216,7 @@ class PoseGraphBackend:
               fixed: dict[str, np.ndarray] | None = None,
               groups: dict[str, dict[str, np.ndarray]] | None = None,
               init_T_map_group: dict[str, np.ndarray] | None = None, *,
-              remove_incrementally: bool = False) -> ClusterSolution:
+              live_update: bool = False) -> ClusterSolution:
         """Optimize the cluster whose segments are ``odom``'s keys (plus ``fixed``'s and
         ``groups``').
 
@@ -231,10 +232,13 @@ class PoseGraphBackend:
         While the cluster stays incremental, a closure already in the graph (same
         keyframe pair) keeps its first measurement; a rebuild uses the current ones.
         A closure that was in the graph and is not in ``closures`` (its overlap was
-        contradicted) forces a rebuild, unless ``remove_incrementally``: then iSAM2 removes
-        its factor (a live update's consistency rounds drop and restore overlaps every
-        update, and a rebuild costs about 0.2 ms per pose against milliseconds for the
-        incremental step), as long as every segment stays tied to the gauge.
+        contradicted) forces a rebuild, unless ``live_update`` (a live update's solve): then
+        iSAM2 removes its factor, as long as every segment stays tied to the gauge, and
+        the extra iterations after an incremental step stop at the first that
+        relinearizes nothing. A live update's consistency rounds add and drop the same
+        contradicted overlaps every update; at city scale a rebuild took 1-2 s per
+        4,000 poses, and each of the five extra iterations nearly as long as the step.
+        The one-shot merge (and the final update of a live one) keeps the full ones.
         """
         import gtsam
 
@@ -254,7 +258,7 @@ class PoseGraphBackend:
             st is not None and set(st.slots) == set(odom) and st.fixed == fixed_n
             and st.groups == groups_n
             and all(len(odom[s]) >= st.n[s] for s in odom)
-            and (st.closures <= keys or (remove_incrementally and st.closures - keys <= st.factor_of.keys()
+            and (st.closures <= keys or (live_update and st.closures - keys <= st.factor_of.keys()
                                          and not _ungauged(anchor, odom, graph_closures, fixed, group_of)))
         )
         odom_noise, base_noise, prior_noise, robust = self._noises()
@@ -337,7 +341,9 @@ class PoseGraphBackend:
                 new_indices = res.getNewFactorsIndices()
                 st.factor_of.update((key, int(new_indices[pos])) for pos, key in added)
                 for _ in range(self.config.isam_extra_updates):
-                    st.isam.update()  # further relinearization steps after a loop closes
+                    # further relinearization steps after a loop closes
+                    if st.isam.update().getVariablesRelinearized() == 0 and live_update:
+                        break
                 st.estimate = st.isam.calculateEstimate()
         else:
             st = _State()

@@ -11,6 +11,14 @@ Each round takes the accepted overlaps not contradicted so far (the live ones):
 
 So a merge made on weak early evidence is undone when later overlaps contradict it.
 
+A live update starts from the previous update's contradictions (``probation``: those its
+graphs disagreed with, unchanged since): they stay out of the graphs and are judged by the
+poses the graphs settle on without them; one that now agrees within the tolerance is
+restored and the round repeats. The one-shot merge (an unbudgeted update) starts from
+none. Without it, every live update put the same wrong overlaps into the graphs, found
+them contradicted and took them out again: two iSAM2 steps of a second or more each on a
+city-scale cluster.
+
 Segment links (the pieces of one recording, automerge_core.server.graph.LinkEdge) tie
 their segments into one node of the clustering and enter the graphs as weak
 factors; a link whose residual in the optimized graph exceeds the tolerance and
@@ -20,7 +28,7 @@ cannot join like this), and the round repeats without it.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight, spectral_clusters
@@ -29,7 +37,8 @@ from automerge_core.server.verify import Candidate
 
 __all__ = ["Consensus", "consistency_rounds"]
 
-Solve = Callable[[list[list[str]], list[int], list[Candidate], dict[int, LinkEdge]], GraphSolution]
+# (clusters, live candidates, candidates, live links, judged=candidates judged by the poses only)
+Solve = Callable[..., GraphSolution]
 
 
 @dataclass
@@ -49,25 +58,37 @@ class Consensus:
     accepted: list[int]
     contradicted: dict[int, str]
     links_contradicted: dict[int, str] = field(default_factory=dict)
+    by_residual: list[int] = field(default_factory=list)
 
 
 def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solve, clustering: ClusteringConfig,
                        *, tolerance_m: float, max_rounds: int, ambiguity_ratio: float,
-                       links: list[LinkEdge] | None = None) -> Consensus:
-    """Up to ``max_rounds`` drop-and-recluster rounds (plus the final solve) over the candidates."""
+                       links: list[LinkEdge] | None = None, probation: Collection[int] = ()) -> Consensus:
+    """Up to ``max_rounds`` drop-and-recluster rounds (plus the final solve) over the
+    candidates; ``probation``: accepted candidates that start contradicted (a live update's,
+    see the module docstring)."""
     accepted = [k for k, c in enumerate(candidates) if c.accepted]
-    contradicted: dict[int, str] = {}
+    on_probation = sorted(set(probation) & set(accepted))
+    contradicted: dict[int, str] = {k: "contradicted by its cluster (as in the previous update)"
+                                    for k in on_probation}
     links_contradicted: dict[int, str] = {}
-    by_residual: list[int] = []  # the contradicted ones the optimized graphs disagree with
+    by_residual: list[int] = list(on_probation)  # the contradicted ones the optimized graphs disagree with
     for round_ in range(max_rounds + 1):
         live = [k for k in accepted if k not in contradicted]
         live_links = {j: ln for j, ln in enumerate(links or []) if j not in links_contradicted}
         weights = _pair_weights(candidates, live, clustering)
         clusters = spectral_clusters(segs, weights, clustering, [(ln.seg_a, ln.seg_b) for ln in live_links.values()])
-        solution = solve(clusters, live, candidates, live_links)
+        judged = [k for k in on_probation if k in contradicted]
+        solution = solve(clusters, live, candidates, live_links, judged=judged)
         weakest = _weakest_disagreeing(candidates, live, clusters, solution.residuals_m, tolerance_m, clustering)
         if round_ == max_rounds:
             break
+        agree = [k for k in judged if solution.residuals_m.get(k, float("inf")) <= tolerance_m]
+        if agree:  # the graphs settled where these fit after all: back in, and again
+            for k in agree:
+                del contradicted[k]
+                by_residual.remove(k)
+            continue
         broken = {j: r for j, r in solution.link_residuals_m.items()
                   if r > max(tolerance_m, 3.0 * float(live_links[j].sigmas[3:].max()))}
         if broken:
@@ -88,7 +109,8 @@ def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solv
             if seg is not None:
                 contradicted[k] = f"ambiguous: {seg}'s overlaps place it inconsistently"
     cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
-    return Consensus(clusters, cluster_of, weights, solution, accepted, contradicted, links_contradicted)
+    return Consensus(clusters, cluster_of, weights, solution, accepted, contradicted, links_contradicted,
+                     by_residual)
 
 
 def _weight(c: Candidate, clustering: ClusteringConfig) -> float:

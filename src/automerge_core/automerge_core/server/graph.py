@@ -91,11 +91,14 @@ class ClusterGraphs:
         return s.T[: s.n]
 
     def solve(self, clusters: list[list[str]], live: list[int], candidates: list[Candidate],
-              links: dict[int, LinkEdge] | None = None, *, remove_incrementally: bool = False) -> GraphSolution:
+              links: dict[int, LinkEdge] | None = None, *, live_update: bool = False,
+              judged: list[int] | tuple[int, ...] = ()) -> GraphSolution:
         """Pose graphs of the clusters from the ``live`` candidates (accepted, not contradicted)
-        and the live segment links (index -> link). ``remove_incrementally``: closures of
-        overlaps that left are taken out of a cluster's iSAM2 instead of rebuilding it
-        (PoseGraphBackend.solve)."""
+        and the live segment links (index -> link). ``live_update``: a live (budgeted)
+        update's, whose clusters drop the closures of overlaps that left incrementally
+        (PoseGraphBackend.solve). ``judged``: candidates kept out of the graphs whose
+        residuals (``residuals_m``) are taken from the poses the graphs settle on, where
+        both segments share a cluster (the consistency rounds' probation)."""
         T_map_odom: dict[str, np.ndarray] = {}
         frozen_out: Frozen = {}
         poses: dict[str, np.ndarray] = {}
@@ -107,6 +110,11 @@ class ClusterGraphs:
             h = candidates[k].hypothesis
             if cluster_of[h.seg_a] == cluster_of[h.seg_b]:
                 per_cluster.setdefault(cluster_of[h.seg_a], []).append(k)
+        judged_of: dict[int, list[int]] = {}
+        for k in judged:
+            h = candidates[k].hypothesis
+            if cluster_of[h.seg_a] == cluster_of[h.seg_b]:
+                judged_of.setdefault(cluster_of[h.seg_a], []).append(k)
         links_of: dict[int, dict[int, LinkEdge]] = {}
         for j, ln in (links or {}).items():
             if ln.seg_a in cluster_of and cluster_of[ln.seg_a] == cluster_of.get(ln.seg_b):
@@ -120,8 +128,9 @@ class ClusterGraphs:
                 continue
             anchors.add(members[0])
             edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster.get(c, [])]
+            only_judged = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in judged_of.get(c, [])]
             self._solve_cluster(members, edges, T_map_odom, poses, residuals, frozen_out,
-                                links_of.get(c, {}), link_residuals, remove_incrementally)
+                                links_of.get(c, {}), link_residuals, live_update, only_judged)
         self.backend.keep_only(anchors)
         return GraphSolution(T_map_odom, poses, residuals, frozen_out, link_residuals)
 
@@ -133,7 +142,7 @@ class ClusterGraphs:
     def _solve_cluster(self, members: list[str], edges: list[_Edge], T_map_odom: dict[str, np.ndarray],
                        poses: dict[str, np.ndarray], residuals: dict[int, float], frozen_out: Frozen,
                        links: dict[int, LinkEdge], link_residuals: dict[int, float],
-                       remove_incrementally: bool = False) -> None:
+                       live_update: bool = False, judged: list[_Edge] | None = None) -> None:
         anchor = members[0]
         init, tree = _spanning_tree(anchor, members, edges, self.clustering, list(links.values()))
         in_graph = _graph_edges(edges, tree, self.max_graph_overlaps_per_segment, self.clustering)
@@ -163,11 +172,16 @@ class ClusterGraphs:
                 continue
             factors += mine
             owner.update((f.key(), k) for f in mine)
+        for h, T_a_b, k in judged or []:  # evaluated only
+            Ta, Tb = self._odometry(h.seg_a), self._odometry(h.seg_b)
+            rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
+            left_out.append((k, [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
+                                 for m in factor_rows(len(h.idx_a), self.max_factors_per_overlap)]))
         link_factors = {j: self._link_factor(ln) for j, ln in links.items()}
         factors += link_factors.values()
         sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in own.items()},
                                  {f: {s: P for s, (_, P) in segs.items()} for f, segs in others.items()},
-                                 init_group, remove_incrementally=remove_incrementally)
+                                 init_group, live_update=live_update)
         T_map_odom.update(sol.T_map_odom)
         held = dict(own)
         for frame, segs in others.items():  # re-expressed in this cluster's frame

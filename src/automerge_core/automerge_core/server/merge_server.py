@@ -199,6 +199,12 @@ class ServerConfig:
             raise ConfigError("reverify_growth >= 0 required (0: verify every growth step)")
 
 
+def _candidate_key(c: Candidate) -> tuple:
+    """What a contradiction holds for: the pair, the direction and the registered transform."""
+    h = c.hypothesis
+    return h.seg_a, h.seg_b, h.direction, np.asarray(c.T_a_b, dtype=np.float64).tobytes()
+
+
 class _StepClock:
     """Wall time [s] per named step, summed over the step's laps."""
 
@@ -242,6 +248,9 @@ class MergeServer:
         self.stats: dict[str, int] = dict(self.store.get_meta("stats", {}))
         self._revision: int = int(self.store.get_meta("revision", 0))
         self._link_edges: list[LinkEdge] = []
+        # the last update's candidates its graphs disagreed with (_candidate_key): a live
+        # update's probation (automerge_core.server.consistency)
+        self._probation: set[tuple] = set()
         replayed = self.store.keyframes()
         for kf in replayed:
             self._admit(kf)
@@ -388,7 +397,7 @@ class MergeServer:
             With a budget, overlaps that are still growing wait for ``reverify_growth``
             more matches between two verifications (``result.verifications_waiting``), and
             the consistency rounds take the closures of a contradicted overlap out of its
-            cluster's iSAM2 instead of rebuilding the cluster (``remove_incrementally``,
+            cluster's iSAM2 instead of rebuilding the cluster (``live``,
             automerge_core.server.backend), which at city scale was most of a live update.
             An unbudgeted update rebuilds, as the one-shot merge does.
         """
@@ -414,6 +423,7 @@ class MergeServer:
             clock.lap("verify")
             consensus = self._consistency_rounds(segs, candidates, live)
             clock.lap("consistency")
+        self._probation = {_candidate_key(candidates[k]) for k in consensus.by_residual}
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
@@ -547,13 +557,17 @@ class MergeServer:
 
     def _consistency_rounds(self, segs: list[str], candidates: list[Candidate], live: bool = False) -> Consensus:
         """Step 3: weights, clusters, pose graphs and contradictions (automerge_core.server.consistency).
-        ``live``: a budgeted update's, whose graphs drop closures incrementally."""
+        ``live``: a budgeted update's, whose graphs drop closures incrementally and which
+        starts from the previous update's contradictions (those of its candidates that are
+        unchanged: same pair, direction and registered transform) on probation."""
         cfg = self.config
         self._link_edges = self._links(segs)
-        solve = functools.partial(self.graphs.solve, remove_incrementally=live)
+        solve = functools.partial(self.graphs.solve, live_update=live)
+        probation = [k for k, c in enumerate(candidates) if c.accepted and _candidate_key(c) in self._probation] \
+            if live else []
         return consistency_rounds(segs, candidates, solve, cfg.clustering,
                                   tolerance_m=cfg.consistency_tolerance_m, max_rounds=cfg.max_consistency_rounds,
-                                  ambiguity_ratio=cfg.ambiguity_ratio, links=self._link_edges)
+                                  ambiguity_ratio=cfg.ambiguity_ratio, links=self._link_edges, probation=probation)
 
     def _settle_segments(self) -> None:
         """The keyframe counts of this update, against which the next tells what grew."""
