@@ -258,7 +258,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             bytes_in[seg]["geometry"] += len(encode_geometry(pts, wire.geometry_resolution_m, wire.zstd_level))
             bytes_in[seg]["geometry_messages"] += 1
 
-    def update(sim_s: float, budget_s: float = 0.0) -> Any:
+    def update(sim_s: float, budget_s: float = 0.0, final: bool = False) -> Any:
         nonlocal profile
         prof = None
         if profile_at and not profile and held >= profile_at:
@@ -274,7 +274,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             profile = f"update() at {held} keyframes, {dt:.2f} s\n" + s.getvalue()
         updates.append({"keyframes": held, "update_s": dt, "rss_mb": rss_mb(), "wall_s": time.perf_counter() - t_start,
                         "sim_s": sim_s, "clusters": int(result.stats.get("clusters", 0)),
-                        "deferred": int(result.verifications_deferred),
+                        "deferred": int(result.verifications_deferred), "final": final,
                         **{f"t_{k}": round(float(v), 4) for k, v in result.timings_s.items()},
                         "needed_geometry": len(server.needed_geometry())})
         if progress_file is not None:
@@ -319,12 +319,12 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             wake = min(next_update, events[k][0] / rate if k < len(events) else next_update)
             time.sleep(max(0.0, min(0.2, wake - (time.perf_counter() - t0))))
     bar.close()
-    result = update(events[-1][0] if events else 0.0)
+    result = update(events[-1][0] if events else 0.0, final=True)
     for _ in range(10):
         if not server.needed_geometry():
             break
         answer()
-        result = update(events[-1][0] if events else 0.0)
+        result = update(events[-1][0] if events else 0.0, final=True)
     merge_s = time.perf_counter() - t_start
 
     outputs = build_outputs(server, result, lambda s, i: None)  # no merged maps: not needed for scoring
@@ -332,8 +332,9 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     ev.pop("_gt_in_map", None)
     server.close()
 
+    streaming = [u for u in updates if not u["final"]]  # the final ones: after the last keyframe, unbudgeted
     bins: dict[int, list[float]] = {}
-    for u in updates:
+    for u in streaming:
         bins.setdefault(int(u["keyframes"] // 1000), []).append(u["update_s"])
     per_robot: dict[int, dict[str, float]] = {}
     for name, r in robot_of.items():
@@ -342,7 +343,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         d["m"] += data.segments[name].length_m
     robot_kb_per_km = {r: d["bytes"] / 1000 / max(d["m"] / 1000, 1e-9) for r, d in sorted(per_robot.items())}
     km = data.length_m / 1000
-    late = [u["update_s"] for u in updates if u["keyframes"] >= 20000]
+    late = [u["update_s"] for u in streaming if u["keyframes"] >= 20000]
     sys.path.insert(0, str(HERE))
     from bench_server_memory import array_bytes_per_keyframe, slope_per_1000
 
@@ -355,11 +356,13 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         "preset": data.preset, "seed": data.seed, "segments": len(data.names), "km": round(km, 2),
         "keyframes": data.num_keyframes, "keyframes_held": held, "robots": robots, "order_seed": order_seed,
         "verify_budget_s": verify_budget_s, "store": str(store_path) if store_path is not None else "in memory",
-        "verifications_deferred": sum(u["deferred"] for u in updates),
+        "verifications_deferred": max((u["deferred"] for u in updates), default=0),  # the largest backlog
         "mode": (f"live, x{rate:g}, every {update_period_s:g} s" if live_rate else
                  f"every {update_every} keyframes" if update_every else "one after all keyframes (offline)"),
         "overlaps": {k: ev["overlaps"][k] for k in ("precision", "recall", "false_positives", "missed")},
-        "true_overlaps_50m": sum(float(o["length_m"]) >= 50 for o in data.overlaps),
+        # recall is over pairs of segments (a pair may overlap in several stretches)
+        "true_overlaps_50m": len({tuple(sorted((o["a"], o["b"]))) for o in data.overlaps
+                                  if float(o["length_m"]) >= 50}),
         "clusters_expected": ev["clusters_expected"], "clusters_found": outputs.clusters,
         "clusters_match": ev["clusters_match"], "wrong_merges": ev["wrong_merges"],
         # found clusters that join segments of different expected clusters (a wrong merge of
@@ -369,7 +372,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
                                           for c in outputs.clusters),
         "clusters_ate": ev["clusters_ate"], "segments_before_merging": ev["segments_before_merging"],
         "overlap_misalignment": ev["overlap_misalignment"],
-        "updates": updates, "update_s": _percentiles([u["update_s"] for u in updates]),
+        "updates": updates, "update_s": _percentiles([u["update_s"] for u in streaming]),
+        "final_update_s": [u["update_s"] for u in updates if u["final"]],
         "update_s_by_1000": {f"{b * 1000}-{b * 1000 + 999}": _percentiles(v) for b, v in sorted(bins.items())},
         "update_s_at_20000_plus": _percentiles(late),
         "rss_mb_start": rss_start, "rss_mb_final": rss_mb(),
@@ -416,11 +420,11 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("scenario", f"{res['preset']} seed {res['seed']}: {res['segments']} segments, {res['km']} km, "
                      f"{res['keyframes']} keyframes, {res['robots']} robots, order seed {res['order_seed']}"),
         ("updates", f"{res['mode']}: {res['update_s']['n']} updates; registration budget "
-                    + (f"{res['verify_budget_s']:g} s per update ({res['verifications_deferred']} deferred in all)"
+                    + (f"{res['verify_budget_s']:g} s per update (backlog up to {res['verifications_deferred']})"
                        if res.get("verify_budget_s") else "none")),
-        ("overlap precision / recall (>= 50 m)", f"{ov['precision']:.3f} / {ov['recall']:.3f} of "
-                                                 f"{res['true_overlaps_50m']} (false {len(ov['false_positives'])},"
-                                                 f" missed {len(ov['missed'])})"),
+        ("overlap precision / recall (>= 50 m)",
+         f"{ov['precision']:.3f} / {ov['recall']:.3f} of {res['true_overlaps_50m']} pairs "
+         f"(false {len(ov['false_positives'])}, missed {len(ov['missed'])})"),
         ("wrong merges: clusters joining unrelated segments", f"{res.get('clusters_joining_unrelated', '-')}"),
         ("wrong merges: segments placed > 3 m off in their cluster", f"{len(res['wrong_merges'])}" + (
             " ({:.1f} / {:.1f} / {:.1f} m min / median / max)".format(
@@ -432,7 +436,10 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("merged keyframe ATE (clusters of >= 2)",
          f"max {max_cluster_ate(res):.3f} m, median {np.median([c['ate_rmse_m'] for c in multi]):.3f} m over "
          f"{len(multi)} clusters" if multi else "no cluster of two segments"),
-        ("update time p50 / p95 / max", "{p50:.3f} / {p95:.3f} / {max:.3f} s".format(**res["update_s"])),
+        ("update time p50 / p95 / max (while keyframes stream in)",
+         "{p50:.3f} / {p95:.3f} / {max:.3f} s".format(**res["update_s"])),
+        ("the final updates (unbudgeted: the one-shot result)",
+         " + ".join(f"{t:.1f}" for t in res.get("final_update_s", [])) + " s"),
         ("update time p95 at >= 20,000 keyframes", "{p95:.3f} s ({n} updates)".format(**res["update_s_at_20000_plus"])
          if res["update_s_at_20000_plus"]["n"] else "not reached"),
         ("RSS before the merge / peak / final",
