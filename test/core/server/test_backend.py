@@ -115,6 +115,13 @@ def test_a_contradicted_closure_leaves_the_graph_incrementally_when_asked():
         # and the kept closures' factor indices still name them: removing one more works
         sol2 = inc.solve("A", odom, good[1:], init, live_update=remove)
         assert good[0].key() not in sol2.residuals_m and len(inc._states["A"].factor_of) == len(good) - 1
+        # the one-shot solve after live steps rebuilds: exactly a fresh backend's result
+        state = inc._states["A"]
+        final = inc.solve("A", odom, good[1:], init)
+        assert (inc._states["A"] is not state) == remove
+        fresh = PoseGraphBackend().solve("A", odom, good[1:], init)
+        for s in ("A", "B"):
+            assert np.array_equal(final.poses[s], fresh.poses[s])
 
 
 def test_a_removal_that_would_leave_a_segment_floating_rebuilds():

@@ -172,6 +172,7 @@ class _State:
         self.n: dict[str, int] = {}
         self.closures: set[tuple[str, int, str, int]] = set()
         self.factor_of: dict[tuple[str, int, str, int], int] = {}  # closure key -> its iSAM2 factor index
+        self.live_steps = False  # a live update's step (a removal, early-stopped iterations) since the build
         self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
         self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
         self.group_slots: dict[str, int] = {}
@@ -238,7 +239,9 @@ class PoseGraphBackend:
         relinearizes nothing. A live update's consistency rounds add and drop the same
         contradicted overlaps every update; at city scale a rebuild took 1-2 s per
         4,000 poses, and each of the five extra iterations nearly as long as the step.
-        The one-shot merge (and the final update of a live one) keeps the full ones.
+        The one-shot merge keeps the full ones, and its first solve of a cluster that took
+        live steps rebuilds it: the final (unbudgeted) update of a live run then equals the
+        one-shot merge whatever the live history was.
         """
         import gtsam
 
@@ -255,7 +258,8 @@ class PoseGraphBackend:
         fixed_n = {s: len(P) for s, P in fixed.items()}
         groups_n = {g: {s: len(P) for s, P in m.items()} for g, m in groups.items()}
         incremental = (
-            st is not None and set(st.slots) == set(odom) and st.fixed == fixed_n
+            st is not None and (live_update or not st.live_steps)
+            and set(st.slots) == set(odom) and st.fixed == fixed_n
             and st.groups == groups_n
             and all(len(odom[s]) >= st.n[s] for s in odom)
             and (st.closures <= keys or (live_update and st.closures - keys <= st.factor_of.keys()
@@ -312,6 +316,7 @@ class PoseGraphBackend:
                                                    gtsam.Pose3(c.T_a_b), closure_noise))
 
         if st is not None and incremental:  # (incremental implies a kept state)
+            st.live_steps = st.live_steps or live_update
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
             for s, T in odom.items():
