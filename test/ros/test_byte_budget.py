@@ -90,11 +90,16 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
     for t, _, size, _ in sorted(arrivals, key=lambda a: a[0]):
         total += size
         assert total <= BURST_B + RATE_BPS * (t - t0 + 1.0) + biggest, (t - t0, total)
-    assert geometry[-1][0] - asked_at > 0.5 * sum(a[2] for a in geometry) / RATE_BPS, "the geometry was not held back"
-    # descriptors made while the geometry waited did not wait behind it: they kept coming
-    # about one per keyframe spacing (behind it, none would have come for many seconds)
+    drain_s = sum(a[2] for a in geometry) / RATE_BPS  # the geometry's bytes at the budget's rate
+    assert geometry[-1][0] - asked_at > 0.5 * drain_s, "the geometry was not held back"
+    # descriptors made while the geometry waited did not wait behind it: they kept coming,
+    # each delayed at most by the one sub-map sent before it on a positive balance. Behind
+    # the geometry, none would have come until it had all gone: the whole drain time, which
+    # the assertion above puts at more than half of ``drain_s``; a gap of less than half
+    # of it tells the two apart whatever the machine's load adds to the keyframe spacing
+    # (a loaded CI machine showed a 3.3 s gap: 2 s of spacing, a 1.3 s sub-map ahead).
     during = [a[0] for a in descriptors if asked_at < a[0] < geometry[-1][0]]
     assert len(during) >= 3, "too few descriptors made while the geometry waited (drive too short for the test)"
     gaps = [b - a for a, b in zip([asked_at, *during], during)]
-    assert max(gaps) < 3.0, gaps
+    assert max(gaps) < 0.5 * drain_s, (gaps, drain_s)
     assert float(diag["budget_max_wait_s"]) > 1.0 and int(diag["sent_geometry_bytes"]) > 0
