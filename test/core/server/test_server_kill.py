@@ -13,7 +13,6 @@ accepted closures exactly, T_map_odom and the keyframe poses to a tight toleranc
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import pickle
 import random
@@ -26,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from automerge_core.testing.server_synth import scenario
+from automerge_core.testing.server_synth import interleaved_stream, scenario
 
 HERE = Path(__file__).resolve().parent
 UPDATE_EVERY = 8  # keyframes between two update() calls
@@ -36,17 +35,6 @@ PACE_S = 0.004  # the stream's pace: a pause after each new keyframe, so kills s
 # pair ICPs' tolerance in the poses.
 POSE_ATOL_M = 1e-3
 ROT_ATOL = 1e-4
-
-
-def _stream(segs, seed: int = 5) -> list:
-    """The agents' keyframes interleaved at random (each agent's in order), sub-maps stripped."""
-    rng = random.Random(seed)
-    queues = {n: list(s.keyframes) for n, s in segs.items()}
-    out = []
-    while any(queues.values()):
-        n = rng.choice(sorted(k for k, q in queues.items() if q))
-        out.append(dataclasses.replace(queues[n].pop(0), submap=None))
-    return out
 
 
 def _summary(srv, r) -> dict:
@@ -106,7 +94,7 @@ def inputs(tmp_path_factory):
     segs = scenario()
     d = tmp_path_factory.mktemp("kill_inputs")
     files = {"stream": d / "stream.pkl", "submaps": d / "submaps.pkl"}
-    stream = _stream(segs)
+    stream = interleaved_stream(segs, seed=5)
     files["stream"].write_bytes(pickle.dumps(stream))
     files["submaps"].write_bytes(pickle.dumps({(kf.segment_id, kf.index): kf.submap
                                                for s in segs.values() for kf in s.keyframes}))

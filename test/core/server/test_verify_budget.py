@@ -5,25 +5,13 @@ next update, and once nothing is deferred its result is the one-shot merge's."""
 from __future__ import annotations
 
 import dataclasses
-import random
 
 import numpy as np
 import pytest
 
 from automerge_core.server.loop import serve
 from automerge_core.server.merge_server import MergeServer, ServerConfig
-from automerge_core.testing.server_synth import scenario
-
-
-def _stream(segs, seed: int = 3) -> list:
-    """The agents' keyframes interleaved at random (each agent's in order), sub-maps stripped."""
-    rng = random.Random(seed)
-    queues = {n: list(s.keyframes) for n, s in segs.items()}
-    out = []
-    while any(queues.values()):
-        n = rng.choice(sorted(k for k, q in queues.items() if q))
-        out.append(dataclasses.replace(queues[n].pop(0), submap=None))
-    return out
+from automerge_core.testing.server_synth import interleaved_stream, scenario
 
 
 def _summary(r) -> dict:
@@ -35,7 +23,7 @@ def _summary(r) -> dict:
 def test_a_spent_budget_defers_registrations_and_the_settled_result_is_the_one_shot_merge() -> None:
     segs = scenario()
     submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
-    stream = _stream(segs)
+    stream = interleaved_stream(segs, seed=3)
 
     one_shot = MergeServer(ServerConfig())
     reference = serve(one_shot, stream, lambda s, i: submaps[(s, i)])
@@ -95,7 +83,7 @@ def test_growing_overlaps_wait_for_growth_between_verifications_and_end_in_the_o
     once it has reverify_growth more matches; the result after the stream is the one-shot's."""
     segs = scenario()
     submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
-    stream = _stream(segs)
+    stream = interleaved_stream(segs, seed=3)
     reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
     results: list = []
     config = ServerConfig(reverify_growth=reverify_growth)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+import random
 from functools import lru_cache
 
 import numpy as np
@@ -40,3 +42,15 @@ def placement_error_m(segs, anchor: str, name: str, T_map_odom: np.ndarray) -> f
     T = true_T_map_odom(segs, anchor, name)
     e = (P @ T_map_odom[:3, :3].T + T_map_odom[:3, 3]) - (P @ T[:3, :3].T + T[:3, 3])
     return float(np.max(np.linalg.norm(e, axis=1)))
+
+
+def interleaved_stream(segs, seed: int) -> list:
+    """The agents' keyframes interleaved at random, as a server receives them (each agent's
+    in order), with their sub-maps stripped (they travel on request)."""
+    rng = random.Random(seed)
+    queues = {n: list(s.keyframes) for n, s in segs.items()}
+    out = []
+    while any(queues.values()):
+        n = rng.choice(sorted(k for k, q in queues.items() if q))
+        out.append(dataclasses.replace(queues[n].pop(0), submap=None))
+    return out
