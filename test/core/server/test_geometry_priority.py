@@ -43,7 +43,12 @@ def test_sub_maps_of_new_pairs_are_asked_before_those_of_a_growing_overlap() -> 
     needed = srv.needed_geometry()
     gains = [srv.verifier.needed[k] for k in needed]
     assert gains == sorted(gains, reverse=True)
-    assert needed[0] not in growth_keys and needed[-1] in growth_keys, needed
+    # what the new pairs (A|C, B|C) want is worth more than what the growth wants: C's
+    # sub-maps outrank the growth's, and a sub-map both want (the pairs sit on a grid of
+    # each segment's keyframes, registration.verify_pairs_of) takes the higher worth
+    growth_gain = max(only_growth.verifier.needed[k] for k in growth_keys)
+    assert all(srv.verifier.needed[k] > growth_gain for k in needed if k[0] == "C"), needed
+    assert all(srv.verifier.needed[k] >= only_growth.verifier.needed[k] for k in growth_keys)
     assert set(needed) > growth_keys
     # every sub-map is still asked for: the order changes, not what is verified
     for _ in range(4):

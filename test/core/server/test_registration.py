@@ -8,7 +8,7 @@ import pytest
 from automerge_core.eval.synthetic import follow_path, make_segment, random_walk
 from automerge_core.geometry import inv_T, make_T, rot_z
 from automerge_core.server.registration import (RegistrationConfig, icp_point_to_plane, refine_overlap,
-                                         rough_transform)
+                                         rough_transform, verify_pairs_of)
 
 from automerge_core.testing.server_synth import scenario, true_T_map_odom, world
 
@@ -109,3 +109,26 @@ def test_failed_pairs_get_a_second_try_from_the_pair_that_registered(others_conv
         assert _pair_transform_error(res.T_a_b, T_true, pb[:, :3, 3]) < 1e-6
     else:
         assert not res.accepted and res.reason == "1/3 sub-map pairs passed validation"
+
+
+@pytest.mark.parametrize("reverse", [False, True])
+def test_verify_pairs_spread_over_the_overlap_and_nest_as_it_grows(reverse):
+    """A live overlap re-verified as it grows asks for few new sub-maps: the pairs sit on a
+    grid that only coarsens. Spreading them over first / middle / last match, as before,
+    asked for new keyframes at every step (199 distinct pairs over this growth)."""
+    union, spans = set(), []
+    for n in range(3, 200):
+        idx_a = np.arange(17, 17 + n)
+        idx_b = 500 - idx_a if reverse else idx_a + 50
+        pairs = verify_pairs_of(idx_a, idx_b, 3)
+        assert len(pairs) == 3 and len(set(pairs)) == 3
+        assert all(dict(zip(idx_a.tolist(), idx_b.tolist()))[a] == b for a, b in pairs)  # matched pairs
+        a = sorted(p[0] for p in pairs)
+        spans.append((a[-1] - a[0]) / (n - 1))
+        union |= set(pairs)
+    assert len(union) <= 32, len(union)
+    assert min(spans) >= 0.6  # still spread over most of the overlap
+    # fewer matches than pairs asked for: all of them; one pair per keyframe of A
+    assert verify_pairs_of(np.array([4, 5]), np.array([9, 8]), 3) == [(4, 9), (5, 8)]
+    assert verify_pairs_of(np.array([6, 6, 7]), np.array([1, 2, 3]), 3) == [(6, 1), (7, 3)]
+    assert verify_pairs_of(np.array([], dtype=int), np.array([], dtype=int), 3) == []

@@ -13,6 +13,11 @@ from automerge_core.server.loop import serve
 from automerge_core.server.merge_server import MergeServer, ServerConfig
 from automerge_core.testing.server_synth import interleaved_stream, scenario
 
+# The same closures, T_map_odom equal to 0.1 mm: a keyframe pair's ICP is cached, and a live
+# server first registers it for a smaller overlap, from that overlap's rough fit; ICP
+# stops micrometres from where it stops when started from the one-shot's (a few um here).
+POSE_ATOL_M = 1e-4
+
 
 def _summary(r) -> dict:
     return {"clusters": r.clusters,
@@ -53,7 +58,7 @@ def test_a_spent_budget_defers_registrations_and_the_settled_result_is_the_one_s
     settled = results[-1]
     assert _summary(settled) == _summary(reference)
     for seg, T in reference.T_map_odom.items():
-        np.testing.assert_allclose(settled.T_map_odom[seg], T, atol=1e-6, err_msg=seg)
+        np.testing.assert_allclose(settled.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
     # a live stream (scheduled updates with the budget) ends in the same merge
     again = MergeServer(ServerConfig())
     streamed = serve(again, stream, lambda s, i: submaps[(s, i)], update_every=15, verify_budget_s=1e-9)
@@ -97,4 +102,4 @@ def test_growing_overlaps_wait_for_growth_between_verifications_and_end_in_the_o
     assert results[-1].verifications_waiting == 0  # the updates after the stream have no budget
     assert _summary(streamed) == _summary(reference)
     for seg, T in reference.T_map_odom.items():
-        np.testing.assert_allclose(streamed.T_map_odom[seg], T, atol=1e-6, err_msg=seg)
+        np.testing.assert_allclose(streamed.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)

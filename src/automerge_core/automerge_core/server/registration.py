@@ -44,7 +44,8 @@ class RegistrationConfig:
         second singular value of their spread is below this fraction of the
         first; the rotation then comes from the keyframe orientations.
     num_verify_pairs: matched keyframe pairs whose sub-maps are registered
-        (spread evenly along the overlap); their geometry is requested.
+        (spread along the overlap on a grid that nests as it grows:
+        :func:`verify_pairs_of`); their geometry is requested.
     min_valid_pairs: registered pairs that must pass validation (capped at the
         number of pairs available).
     voxel_m: voxel size of the source sub-map's downsampling before ICP.
@@ -223,17 +224,31 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray, T_init: np.ndarra
 
 
 def verify_pairs_of(idx_a: np.ndarray, idx_b: np.ndarray, count: int) -> list[tuple[int, int]]:
-    """``count`` matched pairs evenly spread along the overlap (a function of the overlap only)."""
-    n = len(idx_a)
-    if n == 0:
+    """``count`` matched pairs spread along the overlap, on a grid that nests as it grows.
+
+    A function of the overlap only (so the settled result does not depend on when updates
+    ran). The pairs are picked evenly among the matches whose keyframe index in A is a
+    multiple of a power of two ``s``, the largest that leaves ``count + 1`` of them or
+    more (with ``count`` the first and last candidates could sit half the overlap apart;
+    with one more, at least 0.6 of it for 3 pairs).
+    As a live overlap grows, ``s`` doubles and the coarser grid is a subset of the finer
+    one, so a re-verification mostly reuses the sub-maps (and the cached pair ICPs) of the
+    last one; spreading ``count`` over all the matches instead (first, middle, last) picks
+    new keyframes at every growth step, and their sub-maps cost the robots' link (an
+    overlap re-verified at every 25 % of growth from 3 to 400 matches: 26 pairs in all
+    against 45).
+    """
+    a, b = np.asarray(idx_a, dtype=np.int64), np.asarray(idx_b, dtype=np.int64)
+    if len(a) == 0 or count < 1:
         return []
-    slots = np.unique(np.round(np.linspace(0, n - 1, min(count, n))).astype(int))
-    out: list[tuple[int, int]] = []
-    for k in slots:
-        pair = (int(idx_a[k]), int(idx_b[k]))
-        if pair not in out:
-            out.append(pair)
-    return out
+    keep = np.sort(np.unique(a, return_index=True)[1])  # one pair per keyframe of A: its first match
+    a, b = a[keep], b[keep]
+    step = 1
+    while np.count_nonzero(a % (2 * step) == 0) > count:
+        step *= 2
+    on_grid = np.flatnonzero(a % step == 0) if len(a) >= count else np.arange(len(a))
+    slots = np.unique(np.round(np.linspace(0, len(on_grid) - 1, min(count, len(on_grid)))).astype(int))
+    return [(int(a[k]), int(b[k])) for k in on_grid[slots]]
 
 
 PairRegistrar = Callable[[int, int, np.ndarray, bool], tuple[np.ndarray, float, float]]
