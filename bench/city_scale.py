@@ -24,7 +24,8 @@ behind), each update with the node's registration budget (update_verify_budget_s
 ``--verify-budget-s``: what it defers is taken up by the next update, at once; the final
 updates have none, so the result is the one-shot merge's); after each update the sub-maps
 it asks for (needed_geometry) are answered from the agents' wire copies. At the end,
-updates until it asks for none. Every update: its wall time, keyframes held, RSS.
+updates until it asks for none. Every update: its wall time, keyframes held, anonymous RSS
+(RssAnon: not the file pages of the memory-mapped keyframe cache, see rss_mb).
 
 Prints a markdown table: overlap precision / recall (ground-truth overlaps of 50 m or more,
 automerge_core.eval.evaluate), wrong merges, clusters expected / found, merged keyframe ATE
@@ -55,8 +56,12 @@ ROOT = HERE.parent
 
 
 def rss_mb() -> float:
+    """Resident anonymous memory [MiB] (RssAnon: the heap, what the server holds). Not VmRSS:
+    that also counts the file pages of this bench's memory-mapped keyframe cache, which
+    every sub-map the server asks for pulls in (96 kB each; 880 MiB over the whole city,
+    and a deployed server has no such cache)."""
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmRSS:"):
+        if line.startswith("RssAnon:"):
             return int(line.split()[1]) / 1024
     return float("nan")
 
@@ -442,10 +447,10 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
          " + ".join(f"{t:.1f}" for t in res.get("final_update_s", [])) + " s"),
         ("update time p95 at >= 20,000 keyframes", "{p95:.3f} s ({n} updates)".format(**res["update_s_at_20000_plus"])
          if res["update_s_at_20000_plus"]["n"] else "not reached"),
-        ("RSS before the merge / peak / final",
+        ("anonymous RSS (RssAnon) before the merge / peak / final",
          f"{res['rss_mb_start']:.0f} / {res['rss_mb_peak']:.0f} / {res['rss_mb_final']:.0f} MiB (store: "
          f"{'in memory, the sub-maps included' if res.get('store', 'in memory') == 'in memory' else 'on disk'})"),
-        ("RSS growth per 1,000 keyframes (past a quarter of them)",
+        ("anonymous RSS growth per 1,000 keyframes (past a quarter of them)",
          f"{res['rss_growth_mb_per_1000']:.2f} MB: {res['rss_growth_mb_per_1000'] / res['own_arrays_mb_per_1000']:.1f} "
          f"times the keyframes' own arrays ({res['own_arrays_mb_per_1000']:.2f} MB)"
          if "rss_growth_mb_per_1000" in res else "-"),
@@ -516,11 +521,11 @@ def plot(res: dict[str, Any], prefix: Path) -> list[Path]:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5))
     a1.plot(kf, rss, ".-", ms=3)
     a1.set_xlabel("keyframes held")
-    a1.set_ylabel("RSS [MiB]")
+    a1.set_ylabel("anonymous RSS [MiB]")
     a1.grid(alpha=0.3)
     a2.plot(wall / 60, rss, ".-", ms=3)
     a2.set_xlabel("merge wall time [min]")
-    a2.set_ylabel("RSS [MiB]")
+    a2.set_ylabel("anonymous RSS [MiB]")
     a2.grid(alpha=0.3)
     fig.suptitle(title)
     fig.tight_layout()

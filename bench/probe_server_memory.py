@@ -15,6 +15,13 @@ memory of the two updates after it (the frozen segments move into the new frame)
     python bench/probe_server_memory.py --loops 10 --work /tmp/bev_tiny
     python bench/probe_server_memory.py --loops 30 --work /tmp/bev_tiny --restart
     python bench/probe_server_memory.py --loops 30 --work /tmp/bev_tiny --new-anchor
+
+With ``--city WORK`` the stream is instead the city preset's keyframe-level fleet of
+``bench/city_scale.py`` (its cache in WORK/keyframes/, the plan's first ``--max-km``),
+delivered as its fleet delivers it, an update every 500 keyframes and the sub-maps asked
+for answered after each: where the city run's 55 MB per 1,000 keyframes sit.
+
+    python bench/probe_server_memory.py --city /tmp/city --max-km 40
 """
 
 from __future__ import annotations
@@ -59,14 +66,19 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="simulator seed (default 0)")
     ap.add_argument("--work", type=Path, default=None, help="dataset / keyframe cache directory")
     ap.add_argument("--restart", action="store_true", help="resume a new server from the store instead")
+    ap.add_argument("--city", type=Path, default=None,
+                    help="bench/city_scale.py's WORK: stream its city fleet instead of the looped dataset")
+    ap.add_argument("--max-km", type=float, default=40.0, help="with --city: the plan's first segments up to this")
     ap.add_argument("--new-anchor", action="store_true",
                     help="then one loop under names that sort first: every cluster's anchor changes")
     args = ap.parse_args()
+    libc = ctypes.CDLL("libc.so.6")
+    if args.city is not None:
+        return _probe_city(args.city, args.max_km, libc)
     work = args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}"
     kfs = _keyframes(work, args.preset, args.seed)
     stream = sorted((kf for bag in kfs.values() for kf in bag), key=lambda k: k.stamp_ns)
     span_ns = stream[-1].stamp_ns - stream[0].stamp_ns + 10**9
-    libc = ctypes.CDLL("libc.so.6")
 
     def report(what: str) -> None:
         gc.collect()
@@ -113,16 +125,50 @@ def main() -> int:
             report(f"second update in {time.perf_counter() - t0:.1f} s ({len(r.overlaps)} overlaps)")
             srv.close()
             return 0
-        srv.backend.keep_only(set())
-        report("without the iSAM2 states")
-        srv._matchers.clear()
-        report("without the pair matchers")
-        srv._hypotheses.clear()
-        report("without the hypotheses")
-        srv._segments.clear()
-        report("without the segments")
-        srv.close()
-        report("store closed")
+        _release_in_turn(srv, report)
+    return 0
+
+
+def _release_in_turn(srv, report) -> None:
+    """Drop the server's parts one after the other, the resident memory after each."""
+    srv.backend.keep_only(set())
+    report("without the iSAM2 states")
+    srv._matchers.clear()
+    report("without the pair matchers")
+    srv._hypotheses.clear()
+    report("without the hypotheses")
+    srv.verifier.__dict__.update(_distinct_now={}, _distinct_before={})
+    report("without the distinctiveness verdicts")
+    srv._segments.clear()
+    report("without the segments")
+    srv.close()
+    report("store closed")
+
+
+def _probe_city(work: Path, max_km: float, libc) -> int:
+    from city_scale import fleet_schedule, load_dataset, rss_mb  # RssAnon: not the cache's mapped pages
+
+    from automerge_core.server.merge_server import MergeServer, ServerConfig
+
+    def report(what: str) -> None:
+        gc.collect()
+        libc.malloc_trim(0)
+        print(f"{what:<42} RSS {rss_mb():7.1f} MB", flush=True)
+
+    data = load_dataset("city", 0, work, max_km=max_km)
+    events, _ = fleet_schedule(data, 10, 0)
+    report(f"city loaded: {len(data.names)} segments, {len(events)} keyframes")
+    with tempfile.TemporaryDirectory() as tmp:
+        srv = MergeServer(ServerConfig(), store_path=Path(tmp) / "server.db")
+        for k, (_, name, idx) in enumerate(events):
+            srv.add_keyframe(data.segments[name].keyframe(idx))
+            if (k + 1) % 500 == 0 or k + 1 == len(events):
+                srv.update()
+                for seg, i in srv.needed_geometry():
+                    srv.add_geometry(seg, i, data.segments[seg].wire_submap(i))
+        srv.update()
+        report(f"{len(events)} keyframes merged")
+        _release_in_turn(srv, report)
     return 0
 
 
