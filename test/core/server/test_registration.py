@@ -126,8 +126,8 @@ def test_verify_pairs_spread_over_the_overlap_and_nest_as_it_grows(reverse):
         a = sorted(p[0] for p in pairs)
         spans.append((a[-1] - a[0]) / (n - 1))
         union |= set(pairs)
-    assert len(union) <= 32, len(union)
-    assert min(spans) >= 0.6  # still spread over most of the overlap
+    assert len(union) <= 40, len(union)
+    assert min(spans) >= 0.65  # still spread over most of the overlap
     # fewer matches than pairs asked for: all of them; one pair per keyframe of A
     assert verify_pairs_of(np.array([4, 5]), np.array([9, 8]), 3) == [(4, 9), (5, 8)]
     assert verify_pairs_of(np.array([6, 6, 7]), np.array([1, 2, 3]), 3) == [(6, 1), (7, 3)]

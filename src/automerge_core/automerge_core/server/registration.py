@@ -228,15 +228,16 @@ def verify_pairs_of(idx_a: np.ndarray, idx_b: np.ndarray, count: int) -> list[tu
 
     A function of the overlap only (so the settled result does not depend on when updates
     ran). The pairs are picked evenly among the matches whose keyframe index in A is a
-    multiple of a power of two ``s``, the largest that leaves ``count + 1`` of them or
-    more (with ``count`` the first and last candidates could sit half the overlap apart;
-    with one more, at least 0.6 of it for 3 pairs).
+    multiple of a power of two ``s``, the largest that leaves ``2 count - 1`` of them or
+    more: the pairs then span at least two thirds of the overlap (with ``count``
+    candidates they could sit half of it apart).
     As a live overlap grows, ``s`` doubles and the coarser grid is a subset of the finer
     one, so a re-verification mostly reuses the sub-maps (and the cached pair ICPs) of the
     last one; spreading ``count`` over all the matches instead (first, middle, last) picks
     new keyframes at every growth step, and their sub-maps cost the robots' link (an
-    overlap re-verified at every 25 % of growth from 3 to 400 matches: 26 pairs in all
-    against 45).
+    overlap re-verified at every 25 % of growth from 3 to 400 matches: 29 pairs in all
+    against 45). The merged ATE moves by a few percent either way with the pairs picked
+    (demo seeds 1 / 7, BEV spectrum: 0.799 / 0.733 m before, 0.774 / 0.753 m with this).
     """
     a, b = np.asarray(idx_a, dtype=np.int64), np.asarray(idx_b, dtype=np.int64)
     if len(a) == 0 or count < 1:
@@ -244,7 +245,7 @@ def verify_pairs_of(idx_a: np.ndarray, idx_b: np.ndarray, count: int) -> list[tu
     keep = np.sort(np.unique(a, return_index=True)[1])  # one pair per keyframe of A: its first match
     a, b = a[keep], b[keep]
     step = 1
-    while np.count_nonzero(a % (2 * step) == 0) > count:
+    while np.count_nonzero(a % (2 * step) == 0) >= 2 * count - 1:
         step *= 2
     on_grid = np.flatnonzero(a % step == 0) if len(a) >= count else np.arange(len(a))
     slots = np.unique(np.round(np.linspace(0, len(on_grid) - 1, min(count, len(on_grid)))).astype(int))
