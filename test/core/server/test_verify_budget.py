@@ -13,10 +13,10 @@ from automerge_core.server.loop import serve
 from automerge_core.server.merge_server import MergeServer, ServerConfig
 from automerge_core.testing.server_synth import interleaved_stream, scenario
 
-# The same closures, T_map_odom equal to 0.1 mm: a keyframe pair's ICP is cached, and a live
-# server first registers it for a smaller overlap, from that overlap's rough fit; ICP
-# stops micrometres from where it stops when started from the one-shot's (a few um here).
-POSE_ATOL_M = 1e-4
+# The same closures and T_map_odom: a keyframe pair's ICP is cached by its start too (a live
+# server first registers it for a smaller overlap; from that overlap's rough fit ICP stops
+# micrometres to millimetres from where the one-shot's start takes it).
+POSE_ATOL_M = 1e-6
 
 
 def _summary(r) -> dict:

@@ -381,9 +381,13 @@ class Verifier:
 
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
-        """ICP of two keyframes' sub-maps, cached per keyframe pair and try (in the store only:
-        registrations grow with the overlaps, which grow with the square of the passes)."""
-        key = f"pair|{seg_a}|{ia}|{seg_b}|{ib}" + ("|reseeded" if reseeded else "")
+        """ICP of two keyframes' sub-maps, cached per keyframe pair, try and start (in the
+        store only: registrations grow with the overlaps, which grow with the square of the
+        passes). The start is in the key because ICP's answer depends on it (within its
+        convergence): a live server first registers a pair for a smaller overlap, from that
+        overlap's rough fit, and its settled result must still be the one-shot merge's."""
+        start = hashlib.blake2b(np.ascontiguousarray(T_init, dtype=np.float64).tobytes(), digest_size=8)
+        key = f"pair|{seg_a}|{ia}|{seg_b}|{ib}" + ("|reseeded" if reseeded else "") + f"|{start.hexdigest()}"
         hit = self.store.get_registration(key)
         if hit is None:
             source, target = self.store.get_geometry(seg_b, ib), self.store.get_geometry(seg_a, ia)
