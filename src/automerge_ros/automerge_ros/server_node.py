@@ -252,12 +252,10 @@ class ServerNode(Node):
             t0 = time.perf_counter()
             self.result = r = self.server.update(self.params.update_verify_budget_s)
             self._update_s.append(time.perf_counter() - t0)
-            # the deferred rest at the next tick, and so are the overlaps that waited for more
-            # growth: when the robots stop (a drive or a replay ends) nothing new comes to
-            # trigger an update, and without one their last growth would never be verified:
-            # the geometry it needs not asked for, the status "settled" and a save's one-shot
-            # update left with stand-ins (demo seed 1, a start order: merged poses 30 cm off)
-            self._dirty = self._dirty or r.verifications_deferred > 0 or r.verifications_waiting > 0
+            # the deferred rest at the next tick, and the overlaps that waited for growth: when
+            # the robots stop nothing else triggers an update, the status looked settled and
+            # a save's one-shot update kept stand-ins (demo seed 1, order 22: 30 cm off)
+            self._dirty = self._dirty or r.needs_update
             self._note_overlaps(r)
             self._publish_corrections(r)
             self._publish_status(r)

@@ -103,3 +103,43 @@ def test_growing_overlaps_wait_for_growth_between_verifications_and_end_in_the_o
     assert _summary(streamed) == _summary(reference)
     for seg, T in reference.T_map_odom.items():
         np.testing.assert_allclose(streamed.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
+
+
+def test_a_live_server_that_updates_while_its_result_needs_it_settles_on_the_one_shot_merge() -> None:
+    """The server node's rule, without ROS: budgeted updates only, one more whenever the
+    last one deferred work, waited for growth (MergeResult.needs_update) or geometry came
+    in. Stopping as soon as nothing is deferred and no geometry is pending (the node's rule
+    before) leaves the last growth of the overlaps unverified, a result that is not the
+    one-shot merge's; with the rule, the live server's own updates settle on its overlaps
+    and closures, and a save (unbudgeted) on its poses."""
+    segs = scenario()
+    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
+    stream = interleaved_stream(segs, seed=5)
+    reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
+    live = MergeServer(ServerConfig())
+
+    def answer() -> None:
+        for seg, idx in live.needed_geometry():
+            live.add_geometry(seg, idx, submaps[(seg, idx)])
+
+    for k, kf in enumerate(stream):
+        live.add_keyframe(kf)
+        if k % 5 == 4:
+            live.update(100.0)
+            answer()
+    r = live.update(100.0)  # the robots stopped
+    while r.verifications_deferred or live.needed_geometry():
+        answer()
+        r = live.update(100.0)
+    assert r.verifications_waiting > 0 and _summary(r) != _summary(reference)  # where the node stopped before
+    for _ in range(20):
+        if not (r.needs_update or live.needed_geometry()):
+            break
+        answer()
+        r = live.update(100.0)
+    assert not r.needs_update and not live.needed_geometry()
+    assert _summary(r) == _summary(reference)  # the same overlaps and closures, verified
+    saved = live.update()  # what /automerge/save_results writes: no budget, the graphs rebuilt
+    assert not saved.needed_geometry and _summary(saved) == _summary(reference)
+    for seg, T in reference.T_map_odom.items():
+        np.testing.assert_allclose(saved.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)

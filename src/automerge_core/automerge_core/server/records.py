@@ -138,6 +138,15 @@ class MergeResult:
                 for i, j, c, z in zip(h.idx_a.tolist(), h.idx_b.tolist(), h.costs.tolist(), h.zones.tolist())]
         return self._closures
 
+    @property
+    def needs_update(self) -> bool:
+        """Another update would change this result with no new input: the budget deferred
+        verifications, or overlaps waited for more growth (the next update, if their
+        segments did not grow meanwhile, verifies them as they are). A live server runs
+        one; when the robots stop, nothing else would trigger it, and the last growth of
+        their overlaps would stay unverified, its sub-maps never asked for."""
+        return self.verifications_deferred > 0 or self.verifications_waiting > 0
+
 
 def overlap_records(candidates: list[Candidate], contradicted: dict[int, str],
                     clustering: ClusteringConfig) -> list[OverlapRecord]:
