@@ -19,7 +19,8 @@ memory of the two updates after it (the frozen segments move into the new frame)
 With ``--city WORK`` the stream is instead the city preset's keyframe-level fleet of
 ``bench/city_scale.py`` (its cache in WORK/keyframes/, the plan's first ``--max-km``),
 delivered as its fleet delivers it, an update every 500 keyframes and the sub-maps asked
-for answered after each: where the city run's 55 MB per 1,000 keyframes sit.
+for answered after each; the resident memory is the anonymous one (city_scale.rss_mb: not
+the file pages of the memory-mapped cache, which the sub-maps asked for pull in).
 
     python bench/probe_server_memory.py --city /tmp/city --max-km 40
 """
@@ -72,19 +73,14 @@ def main() -> int:
     ap.add_argument("--new-anchor", action="store_true",
                     help="then one loop under names that sort first: every cluster's anchor changes")
     args = ap.parse_args()
-    libc = ctypes.CDLL("libc.so.6")
     if args.city is not None:
-        return _probe_city(args.city, args.max_km, libc)
+        return _probe_city(args.city, args.max_km)
     work = args.work or Path(tempfile.gettempdir()) / f"automerge_soak_{args.preset}_seed{args.seed}"
     kfs = _keyframes(work, args.preset, args.seed)
     stream = sorted((kf for bag in kfs.values() for kf in bag), key=lambda k: k.stamp_ns)
     span_ns = stream[-1].stamp_ns - stream[0].stamp_ns + 10**9
 
-    def report(what: str) -> None:
-        gc.collect()
-        libc.malloc_trim(0)
-        print(f"{what:<42} RSS {rss_mb():7.1f} MB", flush=True)
-
+    report = _reporter(rss_mb)
     report("dataset loaded")
     with tempfile.TemporaryDirectory() as tmp:
         srv = MergeServer(ServerConfig(), store_path=Path(tmp) / "server.db")
@@ -129,6 +125,19 @@ def main() -> int:
     return 0
 
 
+def _reporter(rss_mb):
+    """A report(what) that prints the resident memory (``rss_mb()``) after a collection and
+    glibc's malloc_trim(0), so that what was freed is given back before it is read."""
+    libc = ctypes.CDLL("libc.so.6")
+
+    def report(what: str) -> None:
+        gc.collect()
+        libc.malloc_trim(0)
+        print(f"{what:<42} RSS {rss_mb():7.1f} MB", flush=True)
+
+    return report
+
+
 def _release_in_turn(srv, report) -> None:
     """Drop the server's parts one after the other, the resident memory after each."""
     srv.backend.keep_only(set())
@@ -137,7 +146,7 @@ def _release_in_turn(srv, report) -> None:
     report("without the pair matchers")
     srv._hypotheses.clear()
     report("without the hypotheses")
-    srv.verifier.__dict__.update(_distinct_now={}, _distinct_before={})
+    srv.verifier._distinct_now, srv.verifier._distinct_before = {}, {}
     report("without the distinctiveness verdicts")
     srv._segments.clear()
     report("without the segments")
@@ -145,16 +154,12 @@ def _release_in_turn(srv, report) -> None:
     report("store closed")
 
 
-def _probe_city(work: Path, max_km: float, libc) -> int:
+def _probe_city(work: Path, max_km: float) -> int:
     from city_scale import fleet_schedule, load_dataset, rss_mb  # RssAnon: not the cache's mapped pages
 
     from automerge_core.server.merge_server import MergeServer, ServerConfig
 
-    def report(what: str) -> None:
-        gc.collect()
-        libc.malloc_trim(0)
-        print(f"{what:<42} RSS {rss_mb():7.1f} MB", flush=True)
-
+    report = _reporter(rss_mb)
     data = load_dataset("city", 0, work, max_km=max_km)
     events, _ = fleet_schedule(data, 10, 0)
     report(f"city loaded: {len(data.names)} segments, {len(events)} keyframes")
