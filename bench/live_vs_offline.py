@@ -76,6 +76,9 @@ def summarize(name: str, run_dir: Path, gt, offline_dir: Path | None) -> dict:
         "scans_without_imu": ev.get("scans_without_imu"),
         "time_to_merge_s": ev.get("time_to_merge_s"),
         "failures": ev.get("failures"),
+        # what each robot sent, per km of its drive (the compact wire format's sizes)
+        "bytes_per_km": ev.get("bytes_per_km"),
+        "geometry_messages": {s: v.get("geometry_messages") for s, v in (report.get("bytes_received") or {}).items()},
     }
     if offline_dir is not None:
         from automerge_core.eval.metrics import max_tum_difference_m
@@ -92,6 +95,10 @@ def main() -> int:
     ap.add_argument("--order-seeds", type=int, nargs="+", default=[11, 22, 33])
     ap.add_argument("--work", type=Path, required=True)
     ap.add_argument("--stagger-s", type=float, default=None, help="passed to automerge demo (default: its own)")
+    ap.add_argument("--config-dir", type=Path, default=None,
+                    help="passed to automerge demo: agent.yaml and server.yaml of the live runs (default: config/)."
+                         " The offline run keeps config/: settings that only shape a live server's schedule"
+                         " (reverify_growth, the verification budget) must leave its result as it is")
     args = ap.parse_args()
 
     from automerge_core.sim import load_ground_truth
@@ -116,6 +123,8 @@ def main() -> int:
                "--out", str(run), "--order-seed", str(k)]
         if args.stagger_s is not None:
             cmd += ["--stagger-s", str(args.stagger_s)]
+        if args.config_dir is not None:
+            cmd += ["--config-dir", str(args.config_dir)]
         rc = subprocess.run(cmd).returncode
         row = summarize(f"live, --order-seed {k}", run, gt, offline)
         row["demo_exit_status"] = rc
@@ -124,8 +133,8 @@ def main() -> int:
     print(f"\n{args.preset} seed {args.seed}: live (automerge demo) beside offline (automerge merge)")
     print("| run | clusters as expected | wrong merges | merged ATE m (ours / evo) | live global_pose ATE m |"
           " scans without IMU | time to merge s | max keyframe diff to offline m |"
-          " max merged pose diff to offline m | exit |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+          " max merged pose diff to offline m | MB per km per robot (sub-maps sent) | exit |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         ate = ", ".join(f"{r['ate_m'][k]} / {r['evo_ate_m'].get(k)}" for k in r["ate_m"])
         live = ", ".join(str(v) for v in r["live_global_pose_ate_m"].values())
@@ -133,9 +142,12 @@ def main() -> int:
         imu = sum((r["scans_without_imu"] or {}).values()) if r["scans_without_imu"] is not None else "-"
         ttm = ", ".join(f"{a} {v}" for a, v in (r["time_to_merge_s"] or {}).items()) or "-"
         diff, merged = r.get("max_keyframe_difference_m", "-"), r.get("max_merged_difference_m", "-")
+        sent = ", ".join(f"{a} {v / 1e6:.2f} ({r['geometry_messages'].get(a)})"
+                         for a, v in sorted((r.get("bytes_per_km") or {}).items())) or "-"
         print(f"| {r['run']} | {r['clusters_match']} | {wrong} | {ate} | {live or '-'} | {imu} | {ttm} |"
               f" {diff if isinstance(diff, str) else f'{diff:.4f}'} |"
-              f" {merged if isinstance(merged, str) else f'{merged:.4f}'} | {r.get('demo_exit_status', '-')} |")
+              f" {merged if isinstance(merged, str) else f'{merged:.4f}'} | {sent} |"
+              f" {r.get('demo_exit_status', '-')} |")
     return 0
 
 
