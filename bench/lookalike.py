@@ -6,7 +6,8 @@
 For every dropout level it simulates the look-alike preset (``automerge sim --preset
 lookalike --city template_dropout=D``: one template everywhere, a regular grid, two
 parallel streets that share no road, two true overlaps; bags in WORK/d<D>), runs the
-agent pipeline on every bag (keyframes cached in WORK/d<D>/keyframes.pkl), then the
+agent pipeline on every bag with --descriptor (keyframes cached in
+WORK/d<D>/keyframes_<model id>.pkl), then the
 server offline twice: with the distinctiveness test (the default) and without it
 (``distinct.enabled: false``, the server before it). For each preset:seed in --presets
 (the existing cities, in WORK/<preset>_<seed>) it does the same, to show that their
@@ -27,8 +28,10 @@ from automerge_core.eval.metrics import overlap_precision_recall, wrong_merges_f
 from automerge_core.server.merge_server import MergeServer, ServerConfig
 
 
-def _keyframes(work: Path, preset) -> dict:
-    cache = work / "keyframes.pkl"
+def _keyframes(work: Path, preset, descriptor: str) -> dict:
+    from automerge_core.descriptor import get_descriptor
+
+    cache = work / f"keyframes_{get_descriptor(descriptor).model_id}.pkl"  # other weights, other keyframes
     if cache.exists():
         return pickle.loads(cache.read_bytes())
     from automerge_core.agent.pipeline import AgentConfig, run_agent_on_bag
@@ -36,7 +39,9 @@ def _keyframes(work: Path, preset) -> dict:
 
     if not (work / "ground_truth.json").exists():
         generate_dataset(work, preset, preset_seed(work), overwrite=True, progress=False)
-    kfs = {bag.name: run_agent_on_bag(bag, AgentConfig(), progress=False)
+    config = AgentConfig()
+    config.descriptor.model = descriptor
+    kfs = {bag.name: run_agent_on_bag(bag, config, progress=False)
            for bag in sorted(p for p in work.iterdir() if p.is_dir() and (p / "metadata.yaml").exists())}
     cache.write_bytes(pickle.dumps(kfs))
     return kfs
@@ -74,10 +79,15 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the look-alike cities")
     ap.add_argument("--presets", default="tiny:0,aliasing:0", help="existing cities, preset:seed,... ('' none)")
     ap.add_argument("--plot", default="", help="write recall against dropout here (PNG)")
+    ap.add_argument("--descriptor", default=None,
+                    help="the agents' place descriptor (registry name; default: the agent config's)")
     args = ap.parse_args()
     from automerge_core.sim import load_ground_truth
     from automerge_core.sim.presets import get_preset, lookalike_preset
 
+    from automerge_core.agent.pipeline import DescriptorConfig
+
+    descriptor = args.descriptor or DescriptorConfig().model
     work = Path(args.work)
     cities = [(f"lookalike d={d}", work / f"d{d}", lookalike_preset(dropout=float(d)), args.seed, float(d))
               for d in args.dropouts.split(",") if d]
@@ -88,7 +98,7 @@ def main() -> int:
     for label, folder, preset, seed, dropout in cities:
         folder.mkdir(parents=True, exist_ok=True)
         _SEEDS[folder] = seed
-        kfs = _keyframes(folder, preset)
+        kfs = _keyframes(folder, preset, descriptor)
         gt = load_ground_truth(folder)
         for enabled in (True, False):
             res = _merge(kfs, gt, enabled)
@@ -114,7 +124,7 @@ def main() -> int:
         ax.set_xlabel("template dropout (fraction of a block's objects missing)")
         ax.set_ylabel("overlaps of 50 m+")
         ax.set_ylim(-0.05, 1.05)
-        ax.set_title(f"one-template city (look-alike preset, seed {args.seed})")
+        ax.set_title(f"one-template city (look-alike preset, seed {args.seed}), {descriptor}")
         ax.legend(fontsize=7)
         fig.tight_layout()
         fig.savefig(args.plot, dpi=120)

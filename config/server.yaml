@@ -26,7 +26,7 @@
     # -- the server's (ServerConfig) --
     lcd:
       sequence_length: 7
-      max_sequence_cost: 1.0
+      max_sequence_cost: 0.35
       max_relative_cost: 0.5
       min_cost_zscore: 3.0
       num_zones: 3

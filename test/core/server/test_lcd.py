@@ -106,37 +106,6 @@ def test_overlap_found_in_the_right_direction(other, direction):
         dataclasses.astuple(dataclasses.replace(h, idx_a=0, idx_b=0, costs=0, zones=0))
 
 
-def _with_noise_floor(X: np.ndarray, share: float, rng) -> np.ndarray:
-    """Unit descriptors with ``share`` of their energy in noise of their own: every cosine
-    distance, true matches' included, rises by about ``share``. A learned descriptor (the
-    fused network's matches cost 0.24-0.34 on the tiny city) sits so against the BEV
-    spectrum (0.01-0.03), with the order of its distances kept."""
-    n = rng.normal(size=X.shape)
-    Y = np.sqrt(1.0 - share) * X + np.sqrt(share) * n / np.linalg.norm(n, axis=1, keepdims=True)
-    return (Y / np.linalg.norm(Y, axis=1, keepdims=True)).astype(np.float32)
-
-
-@pytest.mark.parametrize("other,direction", [("B", "same"), ("C", "reverse")])
-def test_overlap_found_whatever_the_descriptors_noise_floor(other, direction):
-    # the candidates' bounds that decide are scale-free (relative to and z-scored against the
-    # pair's own costs): a floor of 0.4 under every distance, where an absolute bound of 0.35
-    # found nothing, still gives the whole overlap
-    segs = scenario()
-    A, pa, da = _arrays(segs["A"])
-    B, pb, db = _arrays(segs[other])
-    rng = np.random.default_rng(7)
-    found = {}
-    for share in (0.0, 0.4):
-        m = PairMatcher("A", other, LcdConfig())
-        m.grow(*((A, B) if share == 0 else (_with_noise_floor(A, share, rng), _with_noise_floor(B, share, rng))))
-        hyps = m.hypotheses(pa, pb, da, db)
-        assert [h.direction for h in hyps] == [direction], share
-        found[share] = hyps[0]
-    assert float(found[0.4].costs.min()) > 0.35
-    assert found[0.4].length_m >= 0.9 * found[0.0].length_m
-    assert len(found[0.4].idx_a) >= 0.8 * len(found[0.0].idx_a)
-
-
 def test_disjoint_segments_and_scattered_lookalikes_give_nothing():
     segs = scenario()
     A, pa, da = _arrays(segs["A"])

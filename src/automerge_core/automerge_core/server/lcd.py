@@ -72,14 +72,13 @@ class LcdConfig:
         look-alikes but need longer overlaps.
     max_sequence_cost: absolute upper bound on a candidate's mean cosine
         distance along its window (descriptors are unit vectors: 0 identical,
-        1 orthogonal, 2 opposite). The scale-free bounds below decide; this one
-        only keeps out windows no more alike than orthogonal ones. An absolute
-        bound tighter than that is a property of one descriptor, not of places:
-        the BEV spectrum's true matches cost 0.01-0.03 and the fused network's
-        0.24-0.34 on the tiny city, so the 0.35 that stood here never bound the
-        first and cut the second's reverse-direction overlaps to half their
-        matches (tiny seed 0: 6 and 7 matches against 12 and 12; docs/results.md,
-        Server).
+        1 orthogonal). It never binds the BEV spectrum (true matches cost
+        0.01-0.03) but does bind the fused network (0.24-0.34 on the tiny city):
+        there it halves short reverse overlaps (tiny: 6 and 7 matches against 12
+        and 12 without it) and it is also what keeps out a false 45 m overlap of
+        mean cost 0.38 on the look-alike city at 10 % dropout, which passes the
+        distinctiveness test (margin 0.35) and registration and merges a segment
+        540 m off when the bound is 0.40 or more (docs/results.md, Server).
     max_relative_cost: a candidate's cost must also be at most this fraction
         of the mean sequence cost over the whole pair (scale-free bound)...
     min_cost_zscore: ...or at least this many standard deviations of the pair's
@@ -111,7 +110,7 @@ class LcdConfig:
     """
 
     sequence_length: int = 7
-    max_sequence_cost: float = 1.0
+    max_sequence_cost: float = 0.35
     max_relative_cost: float = 0.5
     min_cost_zscore: float = 3.0
     num_zones: int = 3
