@@ -8,8 +8,9 @@ as the demo starts its robots, and each keyframe arrives at its start plus its s
 offset in the bag; the server updates every --update-every keyframes with the live node's
 verification budget (config/server.yaml's ``update_verify_budget_s``) and its requests are
 answered at once (automerge_core.server.loop.serve). It prints, per segment, the distinct
-sub-maps asked for live and by one one-shot update of the same keyframes, and whether the
-live result settled on the one-shot's poses. A few seconds to a minute, against about five
+sub-maps asked for live and by one one-shot update of the same keyframes, when (on the
+stream's clock) it first shares a map with another segment, and whether the live result
+settled on the one-shot's poses. A few seconds to a minute, against about five
 minutes for a live demo run (bench/live_vs_offline.py), whose counts it reproduces within a
 few sub-maps (demo seed 1, order 11: 142 against 141 live, 2026-12-18); it leaves out
 what a link does to timing (the requests' round trips, a budget).
@@ -66,29 +67,45 @@ def main() -> int:
     config, node = load_node_parameters(root / "config" / "server.yaml", "automerge_server")
     budget_s = float(node.update_verify_budget_s)
 
-    def run(live: bool) -> tuple[Counter, object, float]:
+    def run(live: bool) -> tuple[Counter, object, float, dict[str, float]]:
         asked: set[tuple[str, int]] = set()
+        now = [0.0]  # the stream's clock: arrival of the keyframe before the update [s]
+        merged_at: dict[str, float] = {}  # segment -> when it first shared a map with another
 
         def geometry(seg: str, idx: int):
             asked.add((seg, idx))
             return submaps.get((seg, idx))
 
+        def on_event(kind: str, k: int, _accepted: bool) -> None:
+            if kind == "update":
+                now[0] = arrivals[k][0]
+
+        def on_result(r) -> None:
+            for c in r.clusters:
+                for seg in c if len(c) > 1 else ():
+                    merged_at.setdefault(seg.split("#")[0], now[0])
+
         t = time.perf_counter()
         server = MergeServer(config)
         result = serve(server, stream, geometry, update_every=args.update_every if live else 0,
-                       verify_budget_s=budget_s if live else 0.0)
-        return Counter(s.split("#")[0] for s, _ in asked), result, time.perf_counter() - t
+                       verify_budget_s=budget_s if live else 0.0, on_event=on_event, on_result=on_result)
+        return Counter(s.split("#")[0] for s, _ in asked), result, time.perf_counter() - t, merged_at
 
-    live, r_live, t_live = run(True)
-    once, r_once, t_once = run(False)
+    live, r_live, t_live, merged_at = run(True)
+    once, r_once, t_once, _ = run(False)
+    start_s = {seg: args.stagger_s * j for j, seg in enumerate(order)}
+    end_s = {seg: start_s[seg] + (keyframes[seg][-1].stamp_ns - keyframes[seg][0].stamp_ns) * 1e-9 for seg in names}
     same = all(np.allclose(r_live.poses[s], r_once.poses[s], atol=1e-6) for s in r_once.poses)
     print(f"{args.work.name}, {model_id}, start order {','.join(order)}, stagger {args.stagger_s:g} s, "
           f"update every {args.update_every} keyframes, budget {budget_s:g} s")
-    print("| segment | sub-maps asked live | one-shot |")
-    print("|---|---|---|")
+    print("| segment | sub-maps asked live | one-shot | shares a map, s after its start (drive s) |")
+    print("|---|---|---|---|")
     for seg in names:
-        print(f"| {seg} | {live.get(seg, 0)} | {once.get(seg, 0)} |")
-    print(f"| all | {sum(live.values())} | {sum(once.values())} |")
+        when = f"{merged_at[seg] - start_s[seg]:.0f}" if seg in merged_at else "never"
+        if seg in merged_at and merged_at[seg] > end_s[seg]:
+            when += " (after its drive)"
+        print(f"| {seg} | {live.get(seg, 0)} | {once.get(seg, 0)} | {when} ({end_s[seg] - start_s[seg]:.0f}) |")
+    print(f"| all | {sum(live.values())} | {sum(once.values())} | |")
     print(f"live settled on the one-shot's poses: {same}; closures {r_live.stats['closures_accepted']} / "
           f"{r_once.stats['closures_accepted']}; {t_live:.0f} s live, {t_once:.0f} s one-shot")
     return 0 if same else 1
