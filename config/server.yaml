@@ -100,4 +100,3 @@
     max_optimized_segments: 16
     matcher_idle_updates: 20
     reverify_growth: 0.25
-    reverify_min_matches: 7

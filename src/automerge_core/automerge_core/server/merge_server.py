@@ -152,12 +152,6 @@ class ServerConfig:
         budget verifies every hypothesis as it is, so the final result is the one-shot
         merge's. At 0.25 an overlap that grows from 10 to 400 matches is verified about 17
         times instead of at each of hundreds of updates.
-    reverify_min_matches: with reverify_growth > 0, a growing overlap also waits for at
-        least this many more matches (default: one sequence-matching window,
-        lcd.sequence_length). A quarter of a young overlap's 4-12 matches is one to three
-        keyframes, and every such step picked other keyframe pairs and asked the robots
-        for their sub-maps: on a replay of the live demo (seed 1, start order 11) 143
-        sub-maps in all, 117 with this, against 46 for a one-shot merge (docs/results.md).
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -178,7 +172,6 @@ class ServerConfig:
     max_optimized_segments: int = 16
     matcher_idle_updates: int = 20
     reverify_growth: float = 0.25
-    reverify_min_matches: int = 7
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.distinct, self.clustering, self.backend, self.auth):
@@ -204,8 +197,6 @@ class ServerConfig:
             raise ConfigError("matcher_idle_updates >= 1 required")
         if self.reverify_growth < 0:
             raise ConfigError("reverify_growth >= 0 required (0: verify every growth step)")
-        if self.reverify_min_matches < 0:
-            raise ConfigError("reverify_min_matches >= 0 required")
 
 
 def _candidate_key(c: Candidate) -> tuple:
@@ -417,8 +408,7 @@ class MergeServer:
         self.store.set_meta("revision", self._revision)
         segs = self._active()
         self._match_new_keyframes(segs)
-        self.verifier.begin_update(verify_budget_s, self.config.reverify_growth, self._grew,
-                                   self.config.reverify_min_matches)
+        self.verifier.begin_update(verify_budget_s, self.config.reverify_growth, self._grew)
         clock.lap("match")
         self.verifier.released = set()
         candidates = self._verify_hypotheses()

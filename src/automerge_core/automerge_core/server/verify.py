@@ -174,14 +174,13 @@ class Verifier:
         self.deferred = 0
         # growing overlaps between two verifications (begin_update's reverify_growth)
         self.reverify_growth = 0.0
-        self.reverify_min_matches = 0
         self.growing: set[str] = set()  # segments with new keyframes in this update
         self.waiting = 0
         # pair, direction -> the version of its overlap last tested, with its verdict (None: test off)
         self._tested: dict[tuple[str, str, str], tuple[OverlapHypothesis, Distinctiveness | None]] = {}
 
     def begin_update(self, budget_s: float = 0.0, reverify_growth: float = 0.0,
-                     growing: set[str] | None = None, reverify_min_matches: int = 0) -> None:
+                     growing: set[str] | None = None) -> None:
         """A new update, which may spend ``budget_s`` [s] of wall time verifying (the
         distinctiveness tests and the sub-map registrations that are not cached; 0: no
         limit). Past half of it, a hypothesis that only refines an accepted overlap (one
@@ -196,17 +195,15 @@ class Verifier:
 
         reverify_growth (with a budget only): while one of its segments grows (in
         ``growing``), an overlap tested before is tested again only once it has this
-        fraction more matches than then, and at least ``reverify_min_matches`` more (it
-        waits meanwhile, :attr:`waiting` counts it, as if its geometry were on the way;
-        the version tested last is registered once its sub-maps are here,
-        :meth:`_register_tested`). An overlap between two robots driving along each
+        fraction more matches than then (it waits meanwhile, :attr:`waiting` counts it, as
+        if its geometry were on the way; the version tested last is registered once its
+        sub-maps are here, :meth:`_register_tested`). An overlap between two robots driving along each
         other grows at every update, and each of its versions is a new hypothesis: tested
         and registered at every step, a city's growing overlaps took the whole budget and
         more, and the new ones waited behind them. Without a budget (offline, a save, the
         final result) every hypothesis is verified as it is."""
         self.budget_s, self.icp_s, self.distinct_s, self.deferred = float(budget_s), 0.0, 0.0, 0
         self.reverify_growth = float(reverify_growth) if budget_s > 0 else 0.0
-        self.reverify_min_matches = int(reverify_min_matches) if budget_s > 0 else 0
         self.growing, self.waiting = set(growing or ()), 0
 
     @property
@@ -222,8 +219,7 @@ class Verifier:
             return None
         if wait_for_growth and self.reverify_growth > 0 and (h.seg_a in self.growing or h.seg_b in self.growing):
             tested = self._tested.get((h.seg_a, h.seg_b, h.direction))
-            if tested is not None and len(h.idx_a) < len(tested[0].idx_a) + max(
-                    self.reverify_growth * len(tested[0].idx_a), self.reverify_min_matches):
+            if tested is not None and len(h.idx_a) < (1.0 + self.reverify_growth) * len(tested[0].idx_a):
                 self.waiting += 1
                 self._register_tested(*tested)
                 return self._interim(h) or Candidate(h, T_rough, None)
@@ -241,9 +237,11 @@ class Verifier:
         stand-in (:meth:`_interim`) while the grown one waits for more growth.
 
         Without this, the sub-maps of a tested version arrived while its overlap grew on, the
-        grown version waited for ``reverify_growth`` and the next test asked for other ones:
-        on a replay of the live demo no overlap was registered until its robots stopped,
-        and the sub-maps asked for meanwhile were never used. Only the stand-in changes; an
+        grown version waited for ``reverify_growth`` and the next test asked for other ones,
+        so an overlap of two segments that grew at every update was not registered until
+        one of them stopped: on a replay of the live demo with an update every two
+        keyframes (bench/replay_requests.py, demo seed 1, order 11) the robots shared a map
+        23-29 s later, two of four only after their drives. Only the stand-in changes; an
         update without a budget verifies the hypothesis as it is (the one-shot result)."""
         if verdict is not None and verdict.ambiguous and release_key(tested) not in self.released:
             return
@@ -254,8 +252,8 @@ class Verifier:
         if any(k not in self.geometry and k not in self.unavailable for k in wanted):
             return
         A, B = self.segments[tested.seg_a], self.segments[tested.seg_b]
-        if max(int(tested.idx_a.max()), -1) >= A.n or max(int(tested.idx_b.max()), -1) >= B.n:
-            return
+        if int(tested.idx_a.max()) >= A.n or int(tested.idx_b.max()) >= B.n:
+            return  # a segment that lost keyframes since (not the version tested)
         T_rough, _ = rough_transform(A.T[tested.idx_a], B.T[tested.idx_b], tested.direction, self.config)
         self._verify_distinct(tested, T_rough, wait_for_growth=False)
 
