@@ -5,14 +5,12 @@ next update, and once nothing is deferred its result is the one-shot merge's."""
 from __future__ import annotations
 
 import dataclasses
-import itertools
 
 import numpy as np
 import pytest
 
 from automerge_core.server.loop import serve
 from automerge_core.server.merge_server import MergeServer, ServerConfig
-from automerge_core.server.verify import Verifier
 from automerge_core.testing.server_synth import interleaved_stream, scenario
 
 # The same closures and T_map_odom: a keyframe pair's ICP is cached by its start too (a live
@@ -145,31 +143,3 @@ def test_a_live_server_that_updates_while_its_result_needs_it_settles_on_the_one
     assert not saved.needed_geometry and _summary(saved) == _summary(reference)
     for seg, T in reference.T_map_odom.items():
         np.testing.assert_allclose(saved.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
-
-
-def test_an_overlap_between_two_robots_driving_at_once_merges_while_they_drive(monkeypatch) -> None:
-    """Both segments grow at every update, so the overlap always waits for growth between
-    tests; the version tested last is registered once its sub-maps are here, so the robots
-    share a map while they drive (without that: only after the stream), and the result
-    after the stream is still the one-shot's."""
-    segs = scenario()
-    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
-    queues = [[dataclasses.replace(kf, submap=None) for kf in segs[n].keyframes] for n in "AB"]
-    stream = [kf for pair in itertools.zip_longest(*queues) for kf in pair if kf is not None]  # A, B, A, B, ...
-    reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
-    assert reference.clusters == [["A", "B"]]
-
-    def clusters_while_driving(server: MergeServer) -> list[int]:
-        results: list = []
-        settled = serve(server, stream, lambda s, i: submaps[(s, i)], update_every=2, verify_budget_s=100.0,
-                        on_result=results.append)
-        assert _summary(settled) == _summary(reference)
-        for seg, T in reference.T_map_odom.items():
-            np.testing.assert_allclose(settled.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
-        assert max(r.verifications_waiting for r in results) > 0  # it did wait for growth
-        return [len(r.clusters) for r in results[: len(stream) // 2]]  # the updates while both drive
-
-    live = clusters_while_driving(MergeServer(ServerConfig()))
-    assert 1 in live and live[-1] == 1, live
-    monkeypatch.setattr(Verifier, "_register_tested", lambda self, tested, verdict: None)  # the code before
-    assert 1 not in clusters_while_driving(MergeServer(ServerConfig()))

@@ -176,8 +176,7 @@ class Verifier:
         self.reverify_growth = 0.0
         self.growing: set[str] = set()  # segments with new keyframes in this update
         self.waiting = 0
-        # pair, direction -> the version of its overlap last tested, with its verdict (None: test off)
-        self._tested: dict[tuple[str, str, str], tuple[OverlapHypothesis, Distinctiveness | None]] = {}
+        self._verified_matches: dict[tuple[str, str, str], int] = {}  # pair, direction -> matches when last tested
 
     def begin_update(self, budget_s: float = 0.0, reverify_growth: float = 0.0,
                      growing: set[str] | None = None) -> None:
@@ -196,8 +195,7 @@ class Verifier:
         reverify_growth (with a budget only): while one of its segments grows (in
         ``growing``), an overlap tested before is tested again only once it has this
         fraction more matches than then (it waits meanwhile, :attr:`waiting` counts it, as
-        if its geometry were on the way; the version tested last is registered once its
-        sub-maps are here, :meth:`_register_tested`). An overlap between two robots driving along each
+        if its geometry were on the way). An overlap between two robots driving along each
         other grows at every update, and each of its versions is a new hypothesis: tested
         and registered at every step, a city's growing overlaps took the whole budget and
         more, and the new ones waited behind them. Without a budget (offline, a save, the
@@ -211,17 +209,15 @@ class Verifier:
         """This update's verification time so far [s]."""
         return self.icp_s + self.distinct_s
 
-    def _deferred(self, h: OverlapHypothesis, T_rough: np.ndarray, wait_for_growth: bool = True) -> Candidate | None:
+    def _deferred(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate | None:
         """The stand-in of ``h`` when its next step (a test or a registration not cached)
-        waits for more growth (unless not ``wait_for_growth``) or the budget defers it, else
-        None (go on)."""
+        waits for more growth or the budget defers it, else None (go on)."""
         if self.budget_s <= 0:
             return None
-        if wait_for_growth and self.reverify_growth > 0 and (h.seg_a in self.growing or h.seg_b in self.growing):
-            tested = self._tested.get((h.seg_a, h.seg_b, h.direction))
-            if tested is not None and len(h.idx_a) < (1.0 + self.reverify_growth) * len(tested[0].idx_a):
+        if self.reverify_growth > 0 and (h.seg_a in self.growing or h.seg_b in self.growing):
+            before = self._verified_matches.get((h.seg_a, h.seg_b, h.direction))
+            if before is not None and len(h.idx_a) < (1.0 + self.reverify_growth) * before:
                 self.waiting += 1
-                self._register_tested(*tested)
                 return self._interim(h) or Candidate(h, T_rough, None)
         if self.spent_s < 0.5 * self.budget_s:
             return None
@@ -230,32 +226,6 @@ class Verifier:
             return None
         self.deferred += 1
         return interim or Candidate(h, T_rough, None)
-
-    def _register_tested(self, tested: OverlapHypothesis, verdict: Distinctiveness | None) -> None:
-        """Register the version of a growing overlap that was last tested, once the sub-maps
-        asked for it are all here (nothing more is asked for); accepted, it is the overlap's
-        stand-in (:meth:`_interim`) while the grown one waits for more growth.
-
-        Without this, the sub-maps of a tested version arrived while its overlap grew on, the
-        grown version waited for ``reverify_growth`` and the next test asked for other ones,
-        so an overlap of two segments that grew at every update was not registered until
-        one of them stopped: on a replay of the live demo with an update every two
-        keyframes (bench/replay_requests.py, demo seed 1, order 11) the robots shared a map
-        23-29 s later, two of four only after their drives. Only the stand-in changes; an
-        update without a budget verifies the hypothesis as it is (the one-shot result)."""
-        if verdict is not None and verdict.ambiguous and release_key(tested) not in self.released:
-            return
-        pairs = verify_pairs_of(tested.idx_a, tested.idx_b, self.config.num_verify_pairs)
-        if self.store.get_registration(_overlap_key(tested, pairs)) is not None:
-            return  # registered already
-        wanted = [(tested.seg_a, i) for i, _ in pairs] + [(tested.seg_b, j) for _, j in pairs]
-        if any(k not in self.geometry and k not in self.unavailable for k in wanted):
-            return
-        A, B = self.segments[tested.seg_a], self.segments[tested.seg_b]
-        if int(tested.idx_a.max()) >= A.n or int(tested.idx_b.max()) >= B.n:
-            return  # a segment that lost keyframes since (not the version tested)
-        T_rough, _ = rough_transform(A.T[tested.idx_a], B.T[tested.idx_b], tested.direction, self.config)
-        self._verify_distinct(tested, T_rough, wait_for_growth=False)
 
     def start(self) -> None:
         """A new round of verification: what is needed is noted afresh."""
@@ -303,7 +273,7 @@ class Verifier:
             res = distinctiveness(A.desc[: A.n], B.desc[: B.n], h.idx_a, h.idx_b, spacing_m(A), spacing_m(B),
                                   self.distinct_config, (h.seg_a, h.seg_b))
             self.distinct_s += time.perf_counter() - t0
-            self._tested[(h.seg_a, h.seg_b, h.direction)] = (h, res)
+            self._verified_matches[(h.seg_a, h.seg_b, h.direction)] = len(h.idx_a)
         self._distinct_now[key] = res
         return res
 
@@ -341,7 +311,7 @@ class Verifier:
         candidate = self._verify_distinct(h, T_rough)
         return Candidate(candidate.hypothesis, candidate.T_rough, candidate.verification, distinct)
 
-    def _verify_distinct(self, h: OverlapHypothesis, T_rough: np.ndarray, wait_for_growth: bool = True) -> Candidate:
+    def _verify_distinct(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate:
         A, B = self.segments[h.seg_a], self.segments[h.seg_b]
         rcfg = self.config
         # The pairs depend on the hypothesis only (not on what was registered before), so
@@ -358,7 +328,7 @@ class Verifier:
             return self._interim(h) or Candidate(h, T_rough, None)
         usable = [(i, j) for i, j in pairs
                   if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
-        stand_in = self._deferred(h, T_rough, wait_for_growth) if usable else None
+        stand_in = self._deferred(h, T_rough) if usable else None
         if stand_in is not None:
             return stand_in
         t0 = time.perf_counter()
@@ -371,8 +341,7 @@ class Verifier:
                                  lambda i, j, T0, again: self._register_pair(h.seg_a, i, h.seg_b, j, T0, again),
                                  centre_b, rcfg)
         self.icp_s += time.perf_counter() - t0
-        if not self.distinct_config.enabled:
-            self._tested[(h.seg_a, h.seg_b, h.direction)] = (h, None)
+        self._verified_matches[(h.seg_a, h.seg_b, h.direction)] = len(h.idx_a)
         verification = Verification.of(res)
         self.store.put_registration(key, verification.to_dict())
         if not self.keep_geometry:
