@@ -6,10 +6,10 @@
 For every dropout level it simulates the look-alike preset (``automerge sim --preset
 lookalike --city template_dropout=D``: one template everywhere, a regular grid, two
 parallel streets that share no road, two true overlaps; bags in WORK/d<D>), runs the
-agent pipeline on every bag with --descriptor (keyframes cached in
-WORK/d<D>/keyframes_<model id>.pkl), then the
-server offline twice: with the distinctiveness test (the default) and without it
-(``distinct.enabled: false``, the server before it). For each preset:seed in --presets
+agent pipeline with --descriptor on every bag (keyframes cached in
+WORK/d<D>/keyframes_<model id>.pkl), then the server offline twice: with the
+distinctiveness test (the default) and without it (``distinct.enabled: false``, the
+server before it). For each preset:seed in --presets
 (the existing cities, in WORK/<preset>_<seed>) it does the same, to show that their
 recall does not change. Prints one row per city and server, writes WORK/lookalike.json
 and the plot of recall against dropout.
@@ -82,10 +82,9 @@ def main() -> int:
     ap.add_argument("--descriptor", default=None,
                     help="the agents' place descriptor (registry name; default: the agent config's)")
     args = ap.parse_args()
+    from automerge_core.agent.pipeline import DescriptorConfig
     from automerge_core.sim import load_ground_truth
     from automerge_core.sim.presets import get_preset, lookalike_preset
-
-    from automerge_core.agent.pipeline import DescriptorConfig
 
     descriptor = args.descriptor or DescriptorConfig().model
     work = Path(args.work)
