@@ -12,8 +12,12 @@ sub-maps asked for live and by one one-shot update of the same keyframes, when (
 stream's clock) it first shares a map with another segment, and whether the live result
 settled on the one-shot's poses. A few seconds to a minute, against about five
 minutes for a live demo run (bench/live_vs_offline.py), whose counts it reproduces within a
-few sub-maps (demo seed 1, order 11: 142 against 141 live, 2026-12-18); it leaves out
-what a link does to timing (the requests' round trips, a budget).
+few sub-maps (demo seed 1, order 11: 142 against 141 live, 2026-12-18). It leaves out
+what the live node's timing does: its timer often updates without new keyframes (then no
+overlap waits for growth), the requests' round trips, a byte budget, and the two cores the
+server shares with the agents (so a change that merges earlier here may not live:
+docs/results.md, Sub-maps a live server asks for). The sub-maps are the agent's, not
+through the wire format.
 """
 
 from __future__ import annotations
