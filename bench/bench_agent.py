@@ -9,6 +9,7 @@ encoded as sent) and as float32 + PointCloud2 (the format before it).
 
     python bench/bench_agent.py                    # generates the tiny preset in a temp dir
     python bench/bench_agent.py --bag DIR/seg_00   # an existing VLP-16 bag
+    python bench/bench_agent.py --descriptor fused # another place descriptor than the agents' default
 """
 
 from __future__ import annotations
@@ -42,6 +43,8 @@ def main() -> int:
     ap.add_argument("--threads", type=int, default=AgentConfig().odometry.max_num_threads,
                     help="KISS-ICP threads (0 = automatic: every core, as config/agent.yaml; the demo's "
                          "agents, five on two cores, use 1)")
+    ap.add_argument("--descriptor", default=AgentConfig().descriptor.model,
+                    help="place descriptor (registry name; default: the agent config's)")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -56,6 +59,7 @@ def main() -> int:
 
     cfg = AgentConfig()
     cfg.odometry.max_num_threads = args.threads
+    cfg.descriptor.model = args.descriptor
     pipe = AgentPipeline(cfg, bag.name)
     stamps: list[int] = []
     orig = pipe.add_scan
