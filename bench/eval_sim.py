@@ -27,13 +27,19 @@ from automerge_core.eval.metrics import (cluster_ate, overlap_precision_recall, 
 from automerge_core.server.merge_server import MergeServer, ServerConfig
 
 
-def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None) -> dict:
+def keyframes_cache(work: Path, descriptor: str | None = None) -> Path:
+    """Where the agent keyframes of ``work`` are cached: keyframes.pkl for the agent config's
+    descriptor (what bench_place_lanes.py and wire_bytes.py read), keyframes_<model id>.pkl
+    for another one named (other weights, other keyframes)."""
     if descriptor is None:
-        cache = work / "keyframes.pkl"
-    else:  # named by the model id: other weights, other keyframes
-        from automerge_core.descriptor import get_descriptor
+        return work / "keyframes.pkl"
+    from automerge_core.descriptor import get_descriptor
 
-        cache = work / f"keyframes_{get_descriptor(descriptor).model_id}.pkl"
+    return work / f"keyframes_{get_descriptor(descriptor).model_id}.pkl"
+
+
+def _keyframes(work: Path, preset: str, seed: int, descriptor: str | None = None) -> dict:
+    cache = keyframes_cache(work, descriptor)
     if cache.exists():
         return pickle.loads(cache.read_bytes())
     if not (work / "ground_truth.json").exists():

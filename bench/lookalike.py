@@ -6,8 +6,9 @@
 For every dropout level it simulates the look-alike preset (``automerge sim --preset
 lookalike --city template_dropout=D``: one template everywhere, a regular grid, two
 parallel streets that share no road, two true overlaps; bags in WORK/d<D>), runs the
-agent pipeline with --descriptor on every bag (keyframes cached in
-WORK/d<D>/keyframes_<model id>.pkl), then the server offline twice: with the
+agent pipeline with --descriptor on every bag (keyframes cached as bench/eval_sim.py
+names them: WORK/d<D>/keyframes.pkl, or keyframes_<model id>.pkl for --descriptor), then
+the server offline twice: with the
 distinctiveness test (the default) and without it (``distinct.enabled: false``, the
 server before it). For each preset:seed in --presets
 (the existing cities, in WORK/<preset>_<seed>) it does the same, to show that their
@@ -26,12 +27,11 @@ from pathlib import Path
 
 from automerge_core.eval.metrics import overlap_precision_recall, wrong_merges_from_poses
 from automerge_core.server.merge_server import MergeServer, ServerConfig
+from eval_sim import keyframes_cache  # bench/: the same cache names as eval_sim's folders
 
 
-def _keyframes(work: Path, preset, descriptor: str) -> dict:
-    from automerge_core.descriptor import get_descriptor
-
-    cache = work / f"keyframes_{get_descriptor(descriptor).model_id}.pkl"  # other weights, other keyframes
+def _keyframes(work: Path, preset, descriptor: str | None) -> dict:
+    cache = keyframes_cache(work, descriptor)
     if cache.exists():
         return pickle.loads(cache.read_bytes())
     from automerge_core.agent.pipeline import AgentConfig, run_agent_on_bag
@@ -40,7 +40,8 @@ def _keyframes(work: Path, preset, descriptor: str) -> dict:
     if not (work / "ground_truth.json").exists():
         generate_dataset(work, preset, preset_seed(work), overwrite=True, progress=False)
     config = AgentConfig()
-    config.descriptor.model = descriptor
+    if descriptor is not None:
+        config.descriptor.model = descriptor
     kfs = {bag.name: run_agent_on_bag(bag, config, progress=False)
            for bag in sorted(p for p in work.iterdir() if p.is_dir() and (p / "metadata.yaml").exists())}
     cache.write_bytes(pickle.dumps(kfs))
@@ -86,7 +87,7 @@ def main() -> int:
     from automerge_core.sim import load_ground_truth
     from automerge_core.sim.presets import get_preset, lookalike_preset
 
-    descriptor = args.descriptor or DescriptorConfig().model
+    descriptor = args.descriptor or DescriptorConfig().model  # for the plot's title
     work = Path(args.work)
     cities = [(f"lookalike d={d}", work / f"d{d}", lookalike_preset(dropout=float(d)), args.seed, float(d))
               for d in args.dropouts.split(",") if d]
@@ -97,7 +98,7 @@ def main() -> int:
     for label, folder, preset, seed, dropout in cities:
         folder.mkdir(parents=True, exist_ok=True)
         _SEEDS[folder] = seed
-        kfs = _keyframes(folder, preset, descriptor)
+        kfs = _keyframes(folder, preset, args.descriptor)
         gt = load_ground_truth(folder)
         for enabled in (True, False):
             res = _merge(kfs, gt, enabled)

@@ -2,7 +2,8 @@
 
     python bench/replay_requests.py --work DIR [--descriptor D] [--order seg_02,seg_00,...] [--stagger-s 45]
 
-WORK is a folder of bench/eval_sim.py (its cached agent keyframes, keyframes_<model id>.pkl).
+WORK is a folder of bench/eval_sim.py (its cached agent keyframes: keyframes.pkl, or
+keyframes_<model id>.pkl for --descriptor).
 The segments start in --order (default: a random one from --order-seed), --stagger-s apart
 as the demo starts its robots, and each keyframe arrives at its start plus its stamp's
 offset in the bag; the server updates every --update-every keyframes with the live node's
@@ -33,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from automerge_core.server.loop import serve
-from automerge_core.server.merge_server import MergeServer
+from automerge_core.server.merge_server import MergeResult, MergeServer
 
 
 def main() -> int:
@@ -47,13 +48,14 @@ def main() -> int:
     args = ap.parse_args()
 
     from automerge_core.agent.pipeline import DescriptorConfig
-    from automerge_core.descriptor import get_descriptor
     from automerge_core.node_config import load_node_parameters
+    from eval_sim import keyframes_cache  # bench/: the folders' cache names
 
-    model_id = get_descriptor(args.descriptor or DescriptorConfig().model).model_id
-    cache = args.work / f"keyframes_{model_id}.pkl"
+    descriptor = args.descriptor or DescriptorConfig().model
+    cache = keyframes_cache(args.work, args.descriptor)
     if not cache.is_file():
-        raise SystemExit(f"{cache} is missing: run bench/eval_sim.py --work {args.work} --descriptor ... first")
+        named = f" --descriptor {args.descriptor}" if args.descriptor else ""
+        raise SystemExit(f"{cache} is missing: run bench/eval_sim.py --work {args.work}{named} first")
     keyframes = pickle.loads(cache.read_bytes())
     names = sorted(keyframes)
     order = args.order.split(",") if args.order else \
@@ -71,7 +73,7 @@ def main() -> int:
     config, node = load_node_parameters(root / "config" / "server.yaml", "automerge_server")
     budget_s = float(node.update_verify_budget_s)
 
-    def run(live: bool) -> tuple[Counter, object, float, dict[str, float]]:
+    def run(live: bool) -> tuple[Counter, MergeResult, float, dict[str, float]]:
         asked: set[tuple[str, int]] = set()
         now = [0.0]  # the stream's clock: arrival of the keyframe before the update [s]
         merged_at: dict[str, float] = {}  # segment -> when it first shared a map with another
@@ -100,7 +102,7 @@ def main() -> int:
     start_s = {seg: args.stagger_s * j for j, seg in enumerate(order)}
     end_s = {seg: start_s[seg] + (keyframes[seg][-1].stamp_ns - keyframes[seg][0].stamp_ns) * 1e-9 for seg in names}
     same = all(np.allclose(r_live.poses[s], r_once.poses[s], atol=1e-6) for s in r_once.poses)
-    print(f"{args.work.name}, {model_id}, start order {','.join(order)}, stagger {args.stagger_s:g} s, "
+    print(f"{args.work.name}, {descriptor}, start order {','.join(order)}, stagger {args.stagger_s:g} s, "
           f"update every {args.update_every} keyframes, budget {budget_s:g} s")
     print("| segment | sub-maps asked live | one-shot | shares a map, s after its start (drive s) |")
     print("|---|---|---|---|")
