@@ -15,6 +15,7 @@ Target: incremental update <= 0.5 s for 24,000 poses.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import time
 
 import numpy as np
@@ -28,7 +29,8 @@ def main() -> int:
     ap.add_argument("--segments", type=int, default=12)
     ap.add_argument("--keyframes", type=int, default=2000, help="per segment")
     ap.add_argument("--steps", type=int, default=5, help="incremental updates to time")
-    ap.add_argument("--set", nargs="*", default=[], help="BackendConfig overrides key=value (floats)")
+    ap.add_argument("--set", nargs="*", default=[],
+                    help="BackendConfig overrides key=value, e.g. keyframes_per_variable=1")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     n, S = args.keyframes, args.segments
@@ -57,13 +59,17 @@ def main() -> int:
     init = {}
     for s in names:
         init[s] = T_world[starts[s]] @ inv_T(odom[s][0])
-    be = PoseGraphBackend(BackendConfig(**{k: float(v) for k, v in [kv.split("=") for kv in args.set]}))
+    overrides = dict(kv.split("=") for kv in args.set)
+    fields = {f.name: f.type for f in dataclasses.fields(BackendConfig)}
+    be = PoseGraphBackend(BackendConfig(**{k: (int(v) if fields[k] in (int, "int") else float(v))
+                                           for k, v in overrides.items()}))
     cur = {s: odom[s][:n] for s in names}
     t0 = time.perf_counter()
     be.solve(names[0], cur, closures, {s: inv_T(init[names[0]]) @ init[s] for s in names})
     t_rebuild = time.perf_counter() - t0
     poses = sum(len(v) for v in cur.values())
-    print(f"cluster: {S} segments, {poses} poses, {len(closures)} closures")
+    print(f"cluster: {S} segments, {poses} poses ({be.config.keyframes_per_variable} keyframes per variable), "
+          f"{len(closures)} closures")
     print(f"rebuild (fresh iSAM2 from the warm start, rebuild_iterations steps): {t_rebuild:.2f} s")
     last = names[-1]
     times = []

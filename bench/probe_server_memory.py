@@ -160,6 +160,9 @@ def _probe_city(work: Path, max_km: float) -> int:
     from automerge_core.server.merge_server import MergeServer, ServerConfig
 
     report = _reporter(rss_mb)
+    import gtsam  # noqa: F401  (the libraries the server loads on its first update: not per keyframe)
+    from scipy.spatial import cKDTree  # noqa: F401
+
     data = load_dataset("city", 0, work, max_km=max_km)
     events, _ = fleet_schedule(data, 10, 0)
     report(f"city loaded: {len(data.names)} segments, {len(events)} keyframes")
@@ -174,6 +177,8 @@ def _probe_city(work: Path, max_km: float) -> int:
         srv.update()
         report(f"{len(events)} keyframes merged")
         _release_in_turn(srv, report)
+        del srv
+        report("server released (all that is left of it)")
     return 0
 
 

@@ -4,7 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from automerge_core.server.backend import BackendConfig, ClosureFactor, PoseGraphBackend, fit_T_map_odom
+from automerge_core.server.backend import (BackendConfig, ClosureFactor, PoseGraphBackend, chain_covariance,
+                                           fit_T_map_odom, interpolate_between_variables)
 from automerge_core.eval.metrics import ate_rmse
 from automerge_core.eval.synthetic import follow_path, make_segment, random_walk
 from automerge_core.geometry import inv_T, make_T, rot_z
@@ -225,3 +226,59 @@ def test_a_rigid_group_reached_only_through_another_group_is_placed():
                                    init_T_map_group=init)
     np.testing.assert_allclose(sol.T_map_group["h"], inv_T(Y), atol=0.02)
     assert np.abs(sol.poses["B2"][:, :3, 3] - PB[40:, :3, 3]).max() < 0.1
+
+
+def test_the_odometry_between_two_variables_has_the_full_chains_covariance():
+    """k steps in one factor: chain_covariance is GTSAM's marginal of the last keyframe of
+    a k-step chain whose first is held (to first order: the two agree to 1 %)."""
+    import gtsam
+
+    A, _ = _two_segments(drift=0.001)
+    T = _odom(A, 9)
+    sig = np.array([0.005] * 3 + [0.1] * 3)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(0, gtsam.Pose3(T[0]), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)))
+    for i in range(9):
+        values.insert(i, gtsam.Pose3(T[i]))
+        if i:
+            graph.add(gtsam.BetweenFactorPose3(i - 1, i, gtsam.Pose3(inv_T(T[i - 1]) @ T[i]),
+                                               gtsam.noiseModel.Diagonal.Sigmas(sig)))
+    marginal = gtsam.Marginals(graph, values).marginalCovariance(8)
+    C = chain_covariance(T, 0, 8, sig)
+    np.testing.assert_allclose(C, marginal, rtol=0.01, atol=1e-9)
+    assert C[5, 5] > 8 * sig[5] ** 2  # more than the steps' own: their rotations' lever arms
+
+
+def test_keyframes_between_variables_take_the_interpolated_correction():
+    T = np.array([make_T(rot_z(0.02 * i), [5.0 * i, 0.3 * i, 0]) for i in range(11)])
+    C0, C1 = make_T(rot_z(0.1), [1.0, 2.0, 0.0]), make_T(rot_z(0.14), [1.4, 1.0, 0.2])
+    X = np.array([C0 @ T[0], C0 @ T[4], C1 @ T[8]])  # variables at keyframes 0, 4, 8
+    P = interpolate_between_variables(T, X, 4)
+    np.testing.assert_array_equal(P[::4], X)
+    np.testing.assert_allclose(P[:5], C0[None] @ T[:5], atol=1e-12)  # the same correction
+    np.testing.assert_allclose(P[6] @ inv_T(T[6]), make_T(rot_z(0.12), [1.2, 1.5, 0.1]), atol=1e-12)
+    np.testing.assert_allclose(P[9:], C1[None] @ T[9:], atol=1e-12)  # after the last: its correction
+
+
+def test_a_variable_every_four_keyframes_solves_as_every_keyframe_does():
+    """Closures at keyframes between variables (every 3rd against every 4th), a segment
+    grown by counts that are no multiple of 4: the same poses as one variable per keyframe
+    to a few cm, with a quarter of the variables; the incremental steps equal the batch."""
+    A, B = _two_segments(drift=0.001)
+    full = {"A": _odom(A), "B": _odom(B)}
+    init = {"B": _warm_start(A, B)}
+    closures = _closures(A, B, every=3)
+    dense = PoseGraphBackend(BackendConfig(keyframes_per_variable=1)).solve("A", full, closures, init)
+    sparse = PoseGraphBackend(BackendConfig(keyframes_per_variable=4))
+    for na, nb in ((37, 23), (61, 50), (len(full["A"]), len(full["B"]))):
+        sol = sparse.solve("A", {"A": full["A"][:na], "B": full["B"][:nb]},
+                           [c for c in closures if c.idx_a < na and c.idx_b < nb], init)
+    assert sparse._states["A"].isam.getLinearizationPoint().size() == sum((len(T) + 3) // 4 for T in full.values())
+    batch = PoseGraphBackend(BackendConfig(keyframes_per_variable=4)).solve("A", full, closures, init)
+    for s in ("A", "B"):
+        assert len(sol.poses[s]) == len(full[s])
+        d = np.linalg.norm(sol.poses[s][:, :3, 3] - dense.poses[s][:, :3, 3], axis=1)
+        assert d.max() < 0.1 and np.median(d) < 0.05, (s, d.max(), np.median(d))
+        d = np.linalg.norm(sol.poses[s][:, :3, 3] - batch.poses[s][:, :3, 3], axis=1)
+        assert d.max() < 0.02
+    assert np.median(list(sol.residuals_m.values())) < 0.05

@@ -1,11 +1,22 @@
 """GTSAM pose graph of one cluster of segments (paper Section VI-C).
 
-Variables: every keyframe pose of every segment of the cluster, in the map
-frame (= the odometry frame of the cluster's anchor segment, its smallest
-segment id).  Factors: Pose3 between-factors of consecutive keyframes of each
-segment (odometry), the accepted inter-segment closures with a robust noise
-model (Cauchy or Huber), and one prior fixing the anchor's first keyframe at
-its odometry pose.
+Variables: the keyframe poses of every segment of the cluster (every
+``keyframes_per_variable``-th, below), in the map frame (= the odometry frame of
+the cluster's anchor segment, its smallest segment id).  Factors: Pose3
+between-factors of consecutive variables of each segment (odometry), the
+accepted inter-segment closures with a robust noise model (Cauchy or Huber),
+and one prior fixing the anchor's first keyframe at its odometry pose.
+
+Pose variables every ``keyframes_per_variable`` keyframes: a segment's variables are
+its keyframes 0, k, 2k, ... (its newest keyframes hang on the last one). The odometry
+between two variables is one factor whose covariance is the k steps' composed (to first
+order the marginal of the full chain); a closure at a keyframe between them attaches to
+the variable before it through the odometry, its noise carried into that variable's frame
+(the adjoint, so that the error whitened is the keyframe's). The keyframes between two
+variables take their two map corrections (T_map_keyframe T_odom_keyframe^-1),
+interpolated. At city scale the Bayes tree held 6 kB per pose and an iSAM2 step of a
+10,000-pose cluster took seconds: both scale with the variables, and the odometry over
+k * 5 m is far more certain than any closure.
 
 Incremental: a cluster's iSAM2 is kept between calls; when only keyframes and
 closures were added (same segments), only the new factors are given to
@@ -50,7 +61,7 @@ if TYPE_CHECKING:
     import gtsam
 
 __all__ = ["BackendConfig", "ClosureFactor", "ClusterSolution", "PoseGraphBackend",
-           "closure_residual_m", "fit_T_map_odom"]
+           "chain_covariance", "closure_residual_m", "fit_T_map_odom", "interpolate_between_variables"]
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +81,8 @@ class BackendConfig:
     relinearize_threshold: iSAM2 relinearization threshold.
     isam_extra_updates: extra iSAM2 iterations after each incremental update
         (a closed loop needs a few relinearizations to converge).
+    keyframes_per_variable: a pose variable every this many keyframes of a segment
+        (1: every keyframe is one); see the module docstring.
     """
 
     odom_sigma_m: float = 0.1
@@ -82,6 +95,7 @@ class BackendConfig:
     rebuild_iterations: int = 8
     relinearize_threshold: float = 0.01
     isam_extra_updates: int = 5
+    keyframes_per_variable: int = 4
 
     def validate(self) -> None:
         if self.robust_kernel not in ("cauchy", "huber"):
@@ -89,6 +103,8 @@ class BackendConfig:
         if min(self.odom_sigma_m, self.odom_sigma_rad, self.closure_sigma_m,
                self.closure_sigma_rad, self.prior_sigma) <= 0:
             raise ConfigError("backend sigmas must be positive")
+        if self.keyframes_per_variable < 1:
+            raise ConfigError("backend.keyframes_per_variable must be 1 or more")
 
 
 @dataclass
@@ -139,6 +155,53 @@ def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
     R = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
     t = (T_map_kf[:, :3, 3] - T_odom_kf[:, :3, 3] @ R.T).mean(0)
     return make_T(R, t)
+
+
+def _adjoint(T: np.ndarray) -> np.ndarray:
+    """(m, 6, 6) adjoint maps of a stack (m, 4, 4) of poses, in GTSAM's order (rotation first)."""
+    R, t = T[:, :3, :3], T[:, :3, 3]
+    skew = np.zeros_like(R)
+    skew[:, 0, 1], skew[:, 0, 2], skew[:, 1, 2] = -t[:, 2], t[:, 1], -t[:, 0]
+    skew[:, 1, 0], skew[:, 2, 0], skew[:, 2, 1] = t[:, 2], -t[:, 1], t[:, 0]
+    A = np.zeros((len(T), 6, 6))
+    A[:, :3, :3] = R
+    A[:, 3:, 3:] = R
+    A[:, 3:, :3] = skew @ R
+    return A
+
+
+def chain_covariance(T_odom_kf: np.ndarray, p: int, q: int, sigmas: np.ndarray) -> np.ndarray:
+    """(6, 6) covariance of the odometry T_kf_p^-1 T_kf_q composed of the q - p steps
+    between consecutive keyframes, each with independent diagonal ``sigmas`` ([rx, ry, rz,
+    x, y, z]), to first order: the sum over the steps j of Ad(T_jq^-1) Sigma Ad(T_jq^-1)^T
+    (step j's error carried to keyframe q, as GTSAM's right-hand perturbations compose)."""
+    A = _adjoint(inv_T(T_odom_kf[q])[None] @ T_odom_kf[p + 1:q + 1])
+    return np.einsum("mij,j,mkj->ik", A, np.asarray(sigmas, dtype=np.float64) ** 2, A)
+
+
+def interpolate_between_variables(T_odom_kf: np.ndarray, T_map_var: np.ndarray, k: int) -> np.ndarray:
+    """(n, 4, 4) T_map_keyframe of a segment whose variables are its keyframes 0, k, 2k, ...
+    (``T_map_var``, their optimized poses). A keyframe between two variables gets their map
+    corrections (T_map_kf T_odom_kf^-1) interpolated by its place between them (rotation
+    along the geodesic, translation linearly); the newest ones, after the last variable,
+    its correction."""
+    n, m = len(T_odom_kf), len(T_map_var)
+    C = T_map_var @ inv_T(T_odom_kf[::k])
+    i = np.arange(n)
+    v = i // k
+    nxt = np.minimum(v + 1, m - 1)
+    w = np.where(v + 1 < m, (i % k) / k, 0.0)
+    from scipy.spatial.transform import Rotation
+
+    R0 = C[v, :3, :3]
+    dR = Rotation.from_matrix(np.swapaxes(R0, 1, 2) @ C[nxt, :3, :3]).as_rotvec()
+    Ci = np.zeros((n, 4, 4))
+    Ci[:, :3, :3] = R0 @ Rotation.from_rotvec(w[:, None] * dR).as_matrix()
+    Ci[:, :3, 3] = (1.0 - w)[:, None] * C[v, :3, 3] + w[:, None] * C[nxt, :3, 3]
+    Ci[:, 3, 3] = 1.0
+    out = Ci @ T_odom_kf
+    out[::k] = T_map_var
+    return out
 
 
 def _ungauged(anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFactor],
@@ -267,6 +330,19 @@ class PoseGraphBackend:
         )
         odom_noise, base_noise, prior_noise, robust = self._noises()
         closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
+        odom_sigmas = np.array([self.config.odom_sigma_rad] * 3 + [self.config.odom_sigma_m] * 3)
+        k = self.config.keyframes_per_variable
+
+        def variable(i: int) -> int:
+            """The keyframe whose pose variable keyframe i hangs on."""
+            return i - i % k
+
+        def add_odometry(graph, slot: int, T: np.ndarray, p: int, q: int) -> None:
+            """The odometry between the variables of keyframes p < q of one segment."""
+            noise = odom_noise if q - p == 1 else gtsam.noiseModel.Gaussian.Covariance(
+                chain_covariance(T, p, q, odom_sigmas))
+            graph.add(gtsam.BetweenFactorPose3(self._key(slot, p), self._key(slot, q),
+                                               gtsam.Pose3(inv_T(T[p]) @ T[q]), noise))
 
         def carried_noise(T_lever: np.ndarray, sigmas: np.ndarray | None):
             """The closure noise of a keyframe at T_lever in a variable's frame: the error
@@ -279,21 +355,36 @@ class PoseGraphBackend:
             a, b = c.seg_a, c.seg_b
             closure_noise = base_noise if c.sigmas is None else gtsam.noiseModel.Robust.Create(
                 robust, gtsam.noiseModel.Diagonal.Sigmas(np.asarray(c.sigmas, dtype=np.float64)))
+
+            def at(seg: str, i: int) -> tuple[int, np.ndarray | None]:
+                """A free segment's keyframe i: the key of its variable, and the keyframe's
+                pose in that variable's frame (None: it is the variable)."""
+                v = variable(i)
+                return self._key(st.slots[seg], v), None if v == i else inv_T(odom[seg][v]) @ odom[seg][i]
+
+            def to_variable(M: np.ndarray, D: np.ndarray | None) -> np.ndarray:
+                return M if D is None else M @ inv_T(D)
+
+            def noise_at(D: np.ndarray | None):
+                return closure_noise if D is None else carried_noise(D, c.sigmas)
+
             ga, gb = group_of.get(a), group_of.get(b)
             if ga is not None and gb is None:
                 if b not in fixed:  # group - free: T_map_b = G P_a T_a_b
+                    kb, Db = at(b, c.idx_b)
                     graph.add(gtsam.BetweenFactorPose3(
-                        self._group_key(st, ga), self._key(st.slots[b], c.idx_b),
-                        gtsam.Pose3(groups[ga][a][c.idx_a] @ c.T_a_b), closure_noise))
+                        self._group_key(st, ga), kb,
+                        gtsam.Pose3(to_variable(groups[ga][a][c.idx_a] @ c.T_a_b, Db)), noise_at(Db)))
                 else:  # group - fixed: F_b = G P_a T_a_b
                     Q = groups[ga][a][c.idx_a] @ c.T_a_b
                     graph.add(gtsam.PriorFactorPose3(self._group_key(st, ga), gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(Q)),
                                                      carried_noise(Q, c.sigmas)))
             elif gb is not None:
                 if a not in fixed and ga is None:  # free - group: T_map_a = G P_b T_a_b^-1
+                    ka, Da = at(a, c.idx_a)
                     graph.add(gtsam.BetweenFactorPose3(
-                        self._group_key(st, gb), self._key(st.slots[a], c.idx_a),
-                        gtsam.Pose3(groups[gb][b][c.idx_b] @ inv_T(c.T_a_b)), closure_noise))
+                        self._group_key(st, gb), ka,
+                        gtsam.Pose3(to_variable(groups[gb][b][c.idx_b] @ inv_T(c.T_a_b), Da)), noise_at(Da)))
                 else:  # fixed or group - group: G_b P_b = G_a P_a T_a_b (G_a = I when fixed)
                     Pb = groups[gb][b][c.idx_b]
                     Pa = fixed[a][c.idx_a] if ga is None else groups[ga][a][c.idx_a]
@@ -304,16 +395,18 @@ class PoseGraphBackend:
                         graph.add(gtsam.BetweenFactorPose3(self._group_key(st, ga), self._group_key(st, gb),
                                                            M, carried_noise(Pb, c.sigmas)))
             elif a in fixed:  # T_map_b = T_map_a(fixed) T_a_b
-                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[b], c.idx_b),
-                                                 gtsam.Pose3(fixed[a][c.idx_a] @ c.T_a_b), closure_noise))
+                kb, Db = at(b, c.idx_b)
+                graph.add(gtsam.PriorFactorPose3(kb, gtsam.Pose3(to_variable(fixed[a][c.idx_a] @ c.T_a_b, Db)),
+                                                 noise_at(Db)))
             elif b in fixed:  # T_map_a = T_map_b(fixed) T_a_b^-1
-                graph.add(gtsam.PriorFactorPose3(self._key(st.slots[a], c.idx_a),
-                                                 gtsam.Pose3(fixed[b][c.idx_b] @ inv_T(c.T_a_b)),
-                                                 closure_noise))
-            else:
-                graph.add(gtsam.BetweenFactorPose3(self._key(st.slots[a], c.idx_a),
-                                                   self._key(st.slots[b], c.idx_b),
-                                                   gtsam.Pose3(c.T_a_b), closure_noise))
+                ka, Da = at(a, c.idx_a)
+                graph.add(gtsam.PriorFactorPose3(ka, gtsam.Pose3(to_variable(fixed[b][c.idx_b] @ inv_T(c.T_a_b), Da)),
+                                                 noise_at(Da)))
+            else:  # the error at b's variable is b's keyframe's, carried by b's offset alone
+                ka, Da = at(a, c.idx_a)
+                kb, Db = at(b, c.idx_b)
+                M = c.T_a_b if Da is None else Da @ c.T_a_b
+                graph.add(gtsam.BetweenFactorPose3(ka, kb, gtsam.Pose3(to_variable(M, Db)), noise_at(Db)))
 
         if st is not None and incremental:  # (incremental implies a kept state)
             st.live_steps = st.live_steps or live_update
@@ -323,13 +416,13 @@ class PoseGraphBackend:
                 slot, n0 = st.slots[s], st.n[s]
                 if len(T) == n0:
                     continue
-                prev = st.estimate.atPose3(self._key(slot, n0 - 1)).matrix()
-                for i in range(n0, len(T)):
-                    rel = inv_T(T[i - 1]) @ T[i]
-                    graph.add(gtsam.BetweenFactorPose3(self._key(slot, i - 1), self._key(slot, i),
-                                                       gtsam.Pose3(rel), odom_noise))
-                    prev = prev @ rel
-                    values.insert(self._key(slot, i), gtsam.Pose3(prev))
+                p = variable(n0 - 1)
+                prev = st.estimate.atPose3(self._key(slot, p)).matrix()
+                for q in range(p + k, len(T), k):
+                    add_odometry(graph, slot, T, p, q)
+                    prev = prev @ inv_T(T[p]) @ T[q]
+                    values.insert(self._key(slot, q), gtsam.Pose3(prev))
+                    p = q
                 st.n[s] = len(T)
             added: list[tuple[int, tuple[str, int, str, int]]] = []  # (graph position, closure key)
             for c in graph_closures:
@@ -363,12 +456,10 @@ class PoseGraphBackend:
                 slot = st.slots[s]
                 Tmo = np.eye(4) if s == anchor else init_T_map_odom.get(s, np.eye(4))
                 init = Tmo @ T
-                for i in range(len(T)):
+                for i in range(0, len(T), k):
                     values.insert(self._key(slot, i), gtsam.Pose3(init[i]))
                     if i > 0:
-                        graph.add(gtsam.BetweenFactorPose3(
-                            self._key(slot, i - 1), self._key(slot, i),
-                            gtsam.Pose3(inv_T(T[i - 1]) @ T[i]), odom_noise))
+                        add_odometry(graph, slot, T, i - k, i)
                 st.n[s] = len(T)
                 if s == anchor and not fixed:
                     graph.add(gtsam.PriorFactorPose3(self._key(slot, 0), gtsam.Pose3(T[0]), prior_noise))
@@ -417,11 +508,12 @@ class PoseGraphBackend:
         keys, allT = keys[order], allT[order]
         poses: dict[str, np.ndarray] = {}
         T_map_odom: dict[str, np.ndarray] = {}
+        k = self.config.keyframes_per_variable
         for s, T in odom.items():
-            want = (np.int64(st.slots[s]) << 32) | np.arange(len(T), dtype=np.int64)
+            want = (np.int64(st.slots[s]) << 32) | np.arange(0, len(T), k, dtype=np.int64)
             X = allT[np.searchsorted(keys, want)]
-            poses[s] = X
-            T_map_odom[s] = fit_T_map_odom(T, X)
+            poses[s] = X if k == 1 else interpolate_between_variables(T, X, k)
+            T_map_odom[s] = fit_T_map_odom(T, poses[s])
         poses.update(fixed)  # (their T_map_odom is the caller's, fitted when it froze them)
         T_map_group = {g: allT[np.searchsorted(keys, self._group_key(st, g))] for g in groups}
         for g, members in groups.items():
