@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from automerge_core.server.lcd import (LcdConfig, OverlapHypothesis, PairMatcher, argmin_rows, edge_consistency,
-                                kmeans_1d, ransac_edge_consistency, sequence_costs)
+                                kmeans_1d, pairwise_distances, ransac_edge_consistency, sequence_costs)
 
 from automerge_core.testing.server_synth import scenario
 
@@ -122,6 +122,29 @@ def test_kmeans_1d_known_answer():
     labels, centres = kmeans_1d(v, 3)
     assert labels.tolist() == [0, 0, 0, 1, 1, 2]
     np.testing.assert_allclose(centres, [0.11, 0.51, 0.9])
+
+
+def test_kmeans_1d_is_lloyds_algorithm():
+    """Against the textbook loop (members' means per centre, an empty one stays) on cost-like
+    values: the same labels, the centres to rounding."""
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        v = np.concatenate([rng.normal(0.02, 0.005, 30), rng.uniform(0.05, 0.4, 200)])
+        centres = np.linspace(v.min(), v.max(), 3)
+        for _ in range(50):
+            labels = np.argmin(np.abs(v[:, None] - centres[None, :]), axis=1)
+            new = np.array([v[labels == c].mean() if np.any(labels == c) else centres[c] for c in range(3)])
+            if np.allclose(new, centres):
+                break
+            centres = new
+        got_labels, got_centres = kmeans_1d(v, 3)
+        assert got_labels.tolist() == labels.tolist()
+        np.testing.assert_allclose(got_centres, centres, rtol=1e-12)
+
+
+def test_pairwise_distances_are_the_norms_bit_for_bit():
+    P = np.random.default_rng(5).normal(0, 300, (257, 3))
+    assert np.array_equal(pairwise_distances(P), np.linalg.norm(P[:, None, :] - P[None, :, :], axis=-1))
 
 
 def test_ransac_keeps_the_rigid_set_and_drops_outliers():

@@ -56,3 +56,35 @@ def test_keyframe_set_holds_what_a_set_of_keys_holds():
     probes = keys | {(f"seg{int(s)}", int(i)) for s, i in zip(rng.integers(0, 12, 3000), rng.integers(-2, 9000, 3000))}
     assert {k for k in probes if k in held} == keys
     assert ("seg0", 1) not in held and ("other", 0) not in held and "seg0" not in held
+
+
+def test_a_hypothesis_rough_fit_is_computed_once_and_is_the_fits_answer(monkeypatch) -> None:
+    """The verifier keeps each hypothesis's rough fit while it is verified round after round
+    (a city's thousands, at every update): an update with nothing new fits none again,
+    and every candidate's T_rough is rough_transform's of its matches."""
+    import automerge_core.server.verify as verify_mod
+    from automerge_core.server.merge_server import MergeServer, ServerConfig
+    from automerge_core.server.registration import rough_transform
+    from automerge_core.testing.server_synth import interleaved_stream, scenario
+
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return rough_transform(*args, **kwargs)
+
+    monkeypatch.setattr(verify_mod, "rough_transform", counted)
+    srv = MergeServer(ServerConfig())
+    for kf in interleaved_stream(scenario(), seed=3):
+        srv.add_keyframe(kf)
+    srv.update()
+    assert calls
+    calls.clear()
+    again = srv.update()
+    assert not calls and again.overlaps
+    for c in srv._verify_hypotheses():
+        h = c.hypothesis
+        A, B = srv._segments[h.seg_a], srv._segments[h.seg_b]
+        T, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, srv.config.registration)
+        assert np.array_equal(c.T_rough, T) and not c.T_rough.flags.writeable
+    srv.close()

@@ -45,7 +45,7 @@ import numpy as np
 from automerge_core.errors import ConfigError
 
 __all__ = ["LcdConfig", "OverlapHypothesis", "PairMatcher", "sequence_costs", "kmeans_1d",
-           "edge_consistency", "ransac_edge_consistency", "argmin_rows", "DIRECTIONS"]
+           "edge_consistency", "pairwise_distances", "ransac_edge_consistency", "argmin_rows", "DIRECTIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -236,15 +236,20 @@ def argmin_rows(S: np.ndarray, block: int = 64) -> tuple[np.ndarray, np.ndarray]
 
 
 def kmeans_1d(values: np.ndarray, k: int, iterations: int = 50) -> tuple[np.ndarray, np.ndarray]:
-    """Deterministic 1-D k-means: (labels, centres) with centres ascending."""
+    """Deterministic 1-D k-means: (labels, centres) with centres ascending.
+
+    Each step assigns every value to its nearest centre and moves the centres to their
+    members' means (one bincount for all of them; an empty centre stays), until the
+    centres no longer move."""
     values = np.asarray(values, dtype=np.float64)
     k = max(1, min(k, len(np.unique(values))))
     centres = np.linspace(values.min(), values.max(), k)
     labels = np.zeros(len(values), dtype=int)
     for _ in range(iterations):
         labels = np.argmin(np.abs(values[:, None] - centres[None, :]), axis=1)
-        new = np.array([values[labels == c].mean() if np.any(labels == c) else centres[c]
-                        for c in range(k)])
+        counts = np.bincount(labels, minlength=k)
+        sums = np.bincount(labels, weights=values, minlength=k)
+        new = np.where(counts > 0, sums / np.maximum(counts, 1), centres)
         if np.allclose(new, centres):
             break
         centres = new
@@ -254,14 +259,26 @@ def kmeans_1d(values: np.ndarray, k: int, iterations: int = 50) -> tuple[np.ndar
     return remap[labels], centres[order]
 
 
+def pairwise_distances(P: np.ndarray) -> np.ndarray:
+    """(M, M) Euclidean distances between the rows of P (M, 3): the bits of
+    ``np.linalg.norm(P[:, None] - P[None], axis=-1)``, without its (M, M, 3) temporary."""
+    d2 = np.zeros((len(P), len(P)))
+    for k in range(P.shape[1]):
+        diff = P[:, None, k] - P[None, :, k]
+        d2 += diff * diff
+    return np.sqrt(d2, out=d2)
+
+
+def _consistent(dA: np.ndarray, dB: np.ndarray, beta: float, tolerance_m: float) -> np.ndarray:
+    return ((dA >= beta * dB) & (dB >= beta * dA)) | (np.abs(dA - dB) <= tolerance_m)
+
+
 def edge_consistency(P: np.ndarray, Q: np.ndarray, beta: float, tolerance_m: float) -> np.ndarray:
     """(M, M) bool: matches m, n consistent (paper's edge-length test).
 
     P, Q: (M, 3) matched keyframe positions in segment a's / b's odometry frame.
     """
-    dA = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=-1)
-    dB = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=-1)
-    return ((dA >= beta * dB) & (dB >= beta * dA)) | (np.abs(dA - dB) <= tolerance_m)
+    return _consistent(pairwise_distances(P), pairwise_distances(Q), beta, tolerance_m)
 
 
 def ransac_edge_consistency(P: np.ndarray, Q: np.ndarray, config: LcdConfig) -> np.ndarray:
@@ -275,9 +292,8 @@ def ransac_edge_consistency(P: np.ndarray, Q: np.ndarray, config: LcdConfig) -> 
     M = len(P)
     if M < 2:
         return np.arange(M)
-    C = edge_consistency(P, Q, config.edge_beta, config.edge_tolerance_m)
-    dA = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=-1)
-    dB = np.linalg.norm(Q[:, None, :] - Q[None, :, :], axis=-1)
+    dA, dB = pairwise_distances(P), pairwise_distances(Q)
+    C = _consistent(dA, dB, config.edge_beta, config.edge_tolerance_m)
     valid = C & (dA >= config.min_edge_m) & (dB >= config.min_edge_m)
     s_idx, t_idx = np.nonzero(np.triu(valid, 1))
     if len(s_idx) == 0:

@@ -163,6 +163,11 @@ class Verifier:
         # keyframe counts and the matches): a settled pair is not tested again every update
         self._distinct_now: dict[tuple, Distinctiveness] = {}
         self._distinct_before: dict[tuple, Distinctiveness] = {}
+        # rough_transform of the hypotheses of this and the previous round, by their matches
+        # (their keyframes' poses never change): a city holds thousands of hypotheses, all
+        # verified at every update, and the fit was a sixth of a live update there
+        self._rough_now: dict[tuple, np.ndarray] = {}
+        self._rough_before: dict[tuple, np.ndarray] = {}
         self.geometry = KeyframeSet(store.geometry_keys())  # sub-maps in the store
         self.unavailable: set[tuple[str, int]] = {tuple(k) for k in store.get_meta("unavailable", [])}
         # sub-maps the verifications of this round wait for -> the expected gain of fetching it
@@ -231,6 +236,7 @@ class Verifier:
         """A new round of verification: what is needed is noted afresh."""
         self.needed = {}
         self._distinct_before, self._distinct_now = self._distinct_now, {}
+        self._rough_before, self._rough_now = self._rough_now, {}
 
     def needed_geometry(self) -> list[tuple[str, int]]:
         """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for, the most
@@ -281,10 +287,22 @@ class Verifier:
         """What a distinctiveness verdict depends on: the pair's keyframe counts and the
         matches (by a 16-byte digest, not their bytes: the verdicts of two rounds of every
         hypothesis are held, and their matches would be a second copy of them)."""
-        digest = hashlib.blake2b(h.idx_a.tobytes(), digest_size=16)
-        digest.update(h.idx_b.tobytes())
         return (h.seg_a, h.seg_b, h.direction, self.segments[h.seg_a].n, self.segments[h.seg_b].n,
-                len(h.idx_a), digest.digest())
+                len(h.idx_a), _matches_digest(h))
+
+    def rough(self, h: OverlapHypothesis) -> np.ndarray:
+        """The hypothesis's rough T_odomA_odomB (registration.rough_transform of its matched
+        keyframes' poses), cached by the matches for this round and the next (read-only)."""
+        key = (h.seg_a, h.seg_b, h.direction, len(h.idx_a), _matches_digest(h))
+        T = self._rough_now.get(key)
+        if T is None:
+            T = self._rough_before.get(key)
+            if T is None:
+                A, B = self.segments[h.seg_a], self.segments[h.seg_b]
+                T, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, self.config)
+                T.flags.writeable = False
+            self._rough_now[key] = T
+        return T
 
     def _distinct_known(self, h: OverlapHypothesis) -> bool:
         key = self._distinct_key(h)
@@ -293,9 +311,7 @@ class Verifier:
     def verify(self, h: OverlapHypothesis) -> Candidate:
         """The hypothesis with its (cached) verification, or none while geometry is missing
         or its alignment is ambiguous (held without registering: no geometry requested)."""
-        A, B = self.segments[h.seg_a], self.segments[h.seg_b]
-        rcfg = self.config
-        T_rough, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, rcfg)
+        T_rough = self.rough(h)
         if self.distinct_config.enabled and not self._distinct_known(h):
             stand_in = self._deferred(h, T_rough)
             if stand_in is not None:
@@ -372,9 +388,7 @@ class Verifier:
         if not (_spans_overlap(old.idx_a, h.idx_a) and _spans_overlap(old.idx_b, h.idx_b)):
             return None  # another stretch of the pair
         v = Verification.from_dict(before["verification"])
-        A, B = self.segments[h.seg_a], self.segments[h.seg_b]
-        T_rough, _ = rough_transform(A.T[old.idx_a], B.T[old.idx_b], old.direction, self.config)
-        return Candidate(old, T_rough, Verification(
+        return Candidate(old, self.rough(old), Verification(
             v.T_a_b, v.fitness, v.rmse_m, True,
             f"interim: as verified over {len(old.idx_a)} matches; the grown overlap's "
             f"{len(h.idx_a)} wait for sub-maps"))
@@ -398,6 +412,13 @@ class Verifier:
             self.store.put_registration(key, hit)
         rmse = float("inf") if hit["rmse_m"] is None else float(hit["rmse_m"])
         return np.asarray(hit["T"]), float(hit["fitness"]), rmse
+
+
+def _matches_digest(h: OverlapHypothesis) -> bytes:
+    """16-byte digest of a hypothesis's matched keyframe indices."""
+    digest = hashlib.blake2b(h.idx_a.tobytes(), digest_size=16)
+    digest.update(h.idx_b.tobytes())
+    return digest.digest()
 
 
 def _accepted_key(h: OverlapHypothesis) -> str:
