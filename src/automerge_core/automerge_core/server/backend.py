@@ -52,6 +52,7 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from automerge_core.server.clustering import connected_components
 from automerge_core.errors import ConfigError
@@ -191,8 +192,6 @@ def interpolate_between_variables(T_odom_kf: np.ndarray, T_map_var: np.ndarray, 
     v = i // k
     nxt = np.minimum(v + 1, m - 1)
     w = np.where(v + 1 < m, (i % k) / k, 0.0)
-    from scipy.spatial.transform import Rotation
-
     R0 = C[v, :3, :3]
     dR = Rotation.from_matrix(np.swapaxes(R0, 1, 2) @ C[nxt, :3, :3]).as_rotvec()
     Ci = np.zeros((n, 4, 4))
