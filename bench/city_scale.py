@@ -281,7 +281,7 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
                         "sim_s": sim_s, "clusters": int(result.stats.get("clusters", 0)),
                         "deferred": int(result.verifications_deferred), "final": final,
                         **{f"t_{k}": round(float(v), 4) for k, v in result.timings_s.items()},
-                        "needed_geometry": len(server.needed_geometry())})
+                        "graph_solves": result.graph_solves, "needed_geometry": len(server.needed_geometry())})
         if progress_file is not None:
             progress_file.write_text(json.dumps({"updates": updates, "profile": profile}))
         return result

@@ -125,6 +125,43 @@ def test_a_contradicted_closure_leaves_the_graph_incrementally_when_asked():
             assert np.array_equal(final.poses[s], fresh.poses[s])
 
 
+def test_a_segment_that_joins_a_cluster_is_added_to_its_isam2_in_a_live_update():
+    """A third pass joins the cluster: a live update adds its variables and closures to the
+    kept iSAM2 (no rebuild) and lands where a rebuild of all three does; a one-shot solve
+    rebuilds instead, and after the live step the next one-shot solve is a fresh build's."""
+    rng = np.random.default_rng(5)
+    A, B = _two_segments(drift=0.001)
+    pC = follow_path(random_walk(np.random.default_rng(5), 80, start_xy=(0, 0), heading_rad=0.2), 0, 80,
+                     lateral_m=-1.0, phase_m=2.0)
+    C = make_segment(world(), "C", pC, rng, with_submaps=False, yaw_drift_rad=0.001)
+    two = {"A": _odom(A), "B": _odom(B)}
+    three = {**two, "C": _odom(C)}
+    to_c = [ClosureFactor("A", i, "C", i, inv_T(A.T_world_kf[i]) @ C.T_world_kf[i]) for i in range(0, 80, 5)]
+    warm_c = make_T(rot_z(-0.04), [-1.5, 2.0, 0.0]) @ inv_T(A.T_world_odom) @ C.T_world_odom
+    init = {"B": _warm_start(A, B), "C": warm_c}
+    closures = _closures(A, B) + to_c
+    rebuilt = PoseGraphBackend().solve("A", three, closures, init)
+    for live, same_state in ((True, True), (False, False)):
+        inc = PoseGraphBackend()
+        inc.solve("A", two, _closures(A, B), init, live_update=live)
+        state = inc._states["A"]
+        sol = inc.solve("A", three, closures, init, live_update=live)
+        assert (inc._states["A"] is state) == same_state
+        assert inc.rebuilds == ({"new cluster": 1, "incremental": 1} if live
+                                else {"new cluster": 1, "segments changed": 1})
+        for s in ("A", "B", "C"):
+            d = np.linalg.norm(sol.poses[s][:, :3, 3] - rebuilt.poses[s][:, :3, 3], axis=1)
+            assert d.max() < 0.02, (live, s, d.max())
+        # C's new slot names none of the others' variables: it moved C, not them
+        assert np.linalg.norm(sol.poses["C"][:, :3, 3] - (warm_c @ three["C"])[:, :3, 3], axis=1).max() > 1.0
+        if live:  # the next one-shot solve rebuilds: exactly a fresh backend's result
+            final = inc.solve("A", three, closures, init)
+            assert inc.rebuilds["one-shot after live steps"] == 1
+            fresh = PoseGraphBackend().solve("A", three, closures, init)
+            for s in ("A", "B", "C"):
+                assert np.array_equal(final.poses[s], fresh.poses[s])
+
+
 def test_a_removal_that_would_leave_a_segment_floating_rebuilds():
     A, B = _two_segments(drift=0.0)
     odom = {"A": _odom(A), "B": _odom(B)}

@@ -22,8 +22,12 @@ Incremental: a cluster's iSAM2 is kept between calls; when only keyframes and
 closures were added (same segments), only the new factors are given to
 iSAM2, and with ``live_update`` closures that left are
 removed from it by their factor indices (and its extra iterations stop once they
-relinearize nothing). When membership changes (a merge, or a merge undone), the cluster is
-rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
+relinearize nothing), and segments that joined the cluster are added to it (their
+variables warm-started where the spanning tree places them, their odometry and closures
+new factors): at city scale a segment joins a 10,000-keyframe cluster every few updates,
+and a rebuild of it took seconds. When a segment leaves (a merge undone) or the frozen
+segments change, and outside live updates when a segment joins or the cluster took live
+steps (_rebuild_reason), the cluster is rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
 cluster's spanning tree of overlaps), iterated ``rebuild_iterations`` times
 (Gauss-Newton steps with relinearization, QR factorization).
 
@@ -47,7 +51,9 @@ variable each, not every frozen keyframe back into the elimination.
 
 from __future__ import annotations
 
+import collections
 import logging
+import time
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -224,6 +230,31 @@ def _ungauged(anchor: str, odom: dict[str, np.ndarray], closures: list[ClosureFa
     return [g[0] for g in connected_components(nodes, links) if not tied & set(g)]
 
 
+def _rebuild_reason(st: _State | None, odom: dict[str, np.ndarray], closure_keys: set,
+                    fixed_n: dict[str, int], groups_n: dict[str, dict[str, int]], live_update: bool) -> str | None:
+    """Why a solve cannot step the cluster's iSAM2 incrementally (None: it can).
+
+    Only a live update (``live_update``) adds segments that joined the cluster and removes
+    closures that left it incrementally; elsewhere either rebuilds, and so does a one-shot
+    solve after live steps, so that the one-shot merge never depends on the live history.
+    A segment that left, a change of the frozen segments (fixed or grouped, or one of them
+    longer) or a segment shorter than before always rebuilds: iSAM2 cannot take variables
+    out, and constants do not change in place."""
+    if st is None:
+        return "new cluster"
+    if st.live_steps and not live_update:
+        return "one-shot after live steps"
+    if not set(st.slots) <= set(odom) or (not live_update and set(st.slots) != set(odom)):
+        return "segments changed"
+    if st.fixed != fixed_n or st.groups != groups_n:
+        return "frozen changed"
+    if any(len(odom[s]) < n for s, n in st.n.items()):
+        return "segment shorter"
+    if not st.closures <= closure_keys and not (live_update and st.closures - closure_keys <= st.factor_of.keys()):
+        return "closure removed"
+    return None
+
+
 class _State:
     # set by PoseGraphBackend.solve before it keeps the state (never read before)
     isam: gtsam.ISAM2
@@ -246,6 +277,10 @@ class PoseGraphBackend:
     def __init__(self, config: BackendConfig | None = None):
         self.config = config or BackendConfig()
         self._states: dict[str, _State] = {}
+        # solves by what they did: "incremental", or why the cluster was rebuilt (_rebuild_reason);
+        # and the seconds spent in rebuilds. Counted since construction; callers take differences.
+        self.rebuilds: collections.Counter[str] = collections.Counter()
+        self.rebuild_s = 0.0
 
     # -- noise models ---------------------------------------------------------------------
     def _noises(self):
@@ -319,14 +354,13 @@ class PoseGraphBackend:
         keys = {c.key() for c in graph_closures}
         fixed_n = {s: len(P) for s, P in fixed.items()}
         groups_n = {g: {s: len(P) for s, P in m.items()} for g, m in groups.items()}
-        incremental = (
-            st is not None and (live_update or not st.live_steps)
-            and set(st.slots) == set(odom) and st.fixed == fixed_n
-            and st.groups == groups_n
-            and all(len(odom[s]) >= st.n[s] for s in odom)
-            and (st.closures <= keys or (live_update and st.closures - keys <= st.factor_of.keys()
-                                         and not _ungauged(anchor, odom, graph_closures, fixed, group_of)))
-        )
+        reason = _rebuild_reason(st, odom, keys, fixed_n, groups_n, live_update)
+        if reason is None and st is not None and live_update and (set(odom) - set(st.slots) or st.closures - keys) \
+                and _ungauged(anchor, odom, graph_closures, fixed, group_of):
+            reason = "ungauged"
+        incremental = reason is None
+        self.rebuilds[reason or "incremental"] += 1
+        t_start = time.perf_counter()
         odom_noise, base_noise, prior_noise, robust = self._noises()
         closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
         odom_sigmas = np.array([self.config.odom_sigma_rad] * 3 + [self.config.odom_sigma_m] * 3)
@@ -411,6 +445,15 @@ class PoseGraphBackend:
             st.live_steps = st.live_steps or live_update
             graph = gtsam.NonlinearFactorGraph()
             values = gtsam.Values()
+            for s in sorted(set(odom) - set(st.slots)):  # joined the cluster (live updates only)
+                st.slots[s] = slot = max([*st.slots.values(), *st.group_slots.values()]) + 1
+                T = odom[s]
+                init = init_T_map_odom.get(s, np.eye(4)) @ T
+                for i in range(0, len(T), k):
+                    values.insert(self._key(slot, i), gtsam.Pose3(init[i]))
+                    if i > 0:
+                        add_odometry(graph, slot, T, i - k, i)
+                st.n[s] = len(T)
             for s, T in odom.items():
                 slot, n0 = st.slots[s], st.n[s]
                 if len(T) == n0:
@@ -488,6 +531,7 @@ class PoseGraphBackend:
                     break  # converged: the next incremental update starts from a settled tree
             st.estimate = st.isam.calculateEstimate()
             self._states[anchor] = st
+            self.rebuild_s += time.perf_counter() - t_start
         return self._solution(st, odom, closures, fixed, groups)
 
     def _group_key(self, st: _State, group: str) -> int:

@@ -38,6 +38,7 @@ order, so the final clusters do not depend on the arrival order.
 
 from __future__ import annotations
 
+import collections
 import functools
 import logging
 import time
@@ -404,6 +405,8 @@ class MergeServer:
         if verify_budget_s < 0:
             raise ValueError(f"verify_budget_s must be >= 0, not {verify_budget_s}")
         clock = _StepClock()
+        backend = self.graphs.backend
+        solves_before, rebuild_s_before = collections.Counter(backend.rebuilds), backend.rebuild_s
         self._revision += 1
         self.store.set_meta("revision", self._revision)
         segs = self._active()
@@ -433,7 +436,8 @@ class MergeServer:
         result.verifications_deferred = self.verifier.deferred
         result.verifications_waiting = self.verifier.waiting
         result.timings_s = {**clock.laps, "distinct": self.verifier.distinct_s, "icp": self.verifier.icp_s,
-                            "total": clock.total()}
+                            "rebuild": backend.rebuild_s - rebuild_s_before, "total": clock.total()}
+        result.graph_solves = dict(backend.rebuilds - solves_before)
         return result
 
     def _released_by_loop(self, candidates: list[Candidate], consensus: Consensus) -> set[tuple]:

@@ -99,8 +99,10 @@ class MergeResult:
         restart): {"from", "to", "sigma_m", "accepted", "reason"} each.
     timings_s: wall time of the update's steps [s]: "match", "verify" (of which
         "distinct": the distinctiveness tests, and "icp": the sub-map registrations),
-        "consistency", "result", "total". Kept out of
-        ``stats``, which depends on the keyframes only.
+        "consistency" (of which "rebuild": cluster iSAM2s built afresh), "result", "total".
+        Kept out of ``stats``, which depends on the keyframes only.
+    graph_solves: the update's cluster solves by what they did: "incremental" (an iSAM2
+        step) or why the cluster was rebuilt (automerge_core.server.backend._rebuild_reason).
     verifications_deferred: hypotheses whose registration this update's budget left to
         the next (MergeServer.update's verify_budget_s; 0 when it had none).
     verifications_waiting: hypotheses of growing overlaps standing as last verified until
@@ -121,6 +123,7 @@ class MergeResult:
     matches: list[OverlapHypothesis] = field(default_factory=list, repr=False)
     links: list[dict] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict, compare=False)
+    graph_solves: dict[str, int] = field(default_factory=dict, compare=False)
     verifications_deferred: int = 0
     verifications_waiting: int = 0
     _closures: list[ClosureRecord] | None = field(default=None, repr=False, compare=False)
