@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from automerge_core.server.backend import (BackendConfig, ClosureFactor, PoseGraphBackend, chain_covariance,
+                                           closure_residual_m, closure_residuals_m,
                                            fit_T_map_odom, interpolate_between_variables)
 from automerge_core.eval.metrics import ate_rmse
 from automerge_core.eval.synthetic import follow_path, make_segment, random_walk
@@ -149,6 +150,12 @@ def test_a_segment_that_joins_a_cluster_is_added_to_its_isam2_in_a_live_update()
         assert (inc._states["A"] is state) == same_state
         assert inc.rebuilds == ({"new cluster": 1, "incremental": 1} if live
                                 else {"new cluster": 1, "segments changed": 1})
+        if live:  # one relinearization per live solve (live_extra_updates): the next solves go on
+            first = np.linalg.norm(sol.poses["C"][:, :3, 3] - rebuilt.poses["C"][:, :3, 3], axis=1).max()
+            for _ in range(6):
+                sol = inc.solve("A", three, closures, init, live_update=True)
+            assert inc._states["A"] is state and not state.relinearizing
+            assert first > 0.05  # (else this test shows nothing about the iterations going on)
         for s in ("A", "B", "C"):
             d = np.linalg.norm(sol.poses[s][:, :3, 3] - rebuilt.poses[s][:, :3, 3], axis=1)
             assert d.max() < 0.02, (live, s, d.max())
@@ -156,7 +163,7 @@ def test_a_segment_that_joins_a_cluster_is_added_to_its_isam2_in_a_live_update()
         assert np.linalg.norm(sol.poses["C"][:, :3, 3] - (warm_c @ three["C"])[:, :3, 3], axis=1).max() > 1.0
         if live:  # the next one-shot solve rebuilds: exactly a fresh backend's result
             final = inc.solve("A", three, closures, init)
-            assert inc.rebuilds["one-shot after live steps"] == 1
+            assert inc.rebuilds["one-shot after live steps"] == 1 and inc._states["A"] is not state
             fresh = PoseGraphBackend().solve("A", three, closures, init)
             for s in ("A", "B", "C"):
                 assert np.array_equal(final.poses[s], fresh.poses[s])
@@ -171,6 +178,18 @@ def test_a_removal_that_would_leave_a_segment_floating_rebuilds():
     state = inc._states["A"]
     inc.solve("A", odom, [], {"B": _warm_start(A, B)}, live_update=True)  # B tied to nothing
     assert inc._states["A"] is not state
+
+
+def test_closure_residuals_in_one_pass_are_each_closures_residual():
+    A, B = _two_segments(drift=0.002)
+    rng = np.random.default_rng(3)
+    poses = {"A": _odom(A), "B": make_T(rot_z(0.3), [4.0, -2.0, 1.0])[None] @ _odom(B)}
+    closures = [ClosureFactor(a, int(i), b, int(j), make_T(rot_z(rng.normal()), rng.normal(size=3) * 5))
+                for a, b in (("A", "B"), ("B", "A"), ("A", "A"))
+                for i, j in rng.integers(0, 80, size=(7, 2))]
+    one_by_one = [closure_residual_m(poses, c) for c in closures]
+    np.testing.assert_allclose(closure_residuals_m(poses, closures), one_by_one, rtol=1e-12, atol=1e-9)
+    assert closure_residuals_m(poses, []).shape == (0,)
 
 
 def test_fit_T_map_odom_recovers_a_rigid_offset_on_a_straight_line():

@@ -68,7 +68,8 @@ if TYPE_CHECKING:
     import gtsam
 
 __all__ = ["BackendConfig", "ClosureFactor", "ClusterSolution", "PoseGraphBackend",
-           "chain_covariance", "closure_residual_m", "fit_T_map_odom", "interpolate_between_variables"]
+           "chain_covariance", "closure_residual_m", "closure_residuals_m", "fit_T_map_odom",
+           "interpolate_between_variables"]
 
 log = logging.getLogger(__name__)
 
@@ -88,6 +89,12 @@ class BackendConfig:
     relinearize_threshold: iSAM2 relinearization threshold.
     isam_extra_updates: extra iSAM2 iterations after each incremental update
         (a closed loop needs a few relinearizations to converge).
+    live_extra_updates: the same after a live update's step. A live server steps every
+        cluster again at its next update (a second or so later), and each step
+        relinearizes what moved, so the iterations spread over the next updates instead
+        of delaying this one; the final, unbudgeted update rebuilds with
+        ``rebuild_iterations``. At city scale the five extra iterations were half of a
+        live update's consistency rounds (docs/results.md).
     keyframes_per_variable: a pose variable every this many keyframes of a segment
         (1: every keyframe is one); see the module docstring.
     """
@@ -102,6 +109,7 @@ class BackendConfig:
     rebuild_iterations: int = 8
     relinearize_threshold: float = 0.01
     isam_extra_updates: int = 5
+    live_extra_updates: int = 1
     keyframes_per_variable: int = 4
 
     def validate(self) -> None:
@@ -110,6 +118,8 @@ class BackendConfig:
         if min(self.odom_sigma_m, self.odom_sigma_rad, self.closure_sigma_m,
                self.closure_sigma_rad, self.prior_sigma) <= 0:
             raise ConfigError("backend sigmas must be positive")
+        if self.isam_extra_updates < 0 or self.live_extra_updates < 0:
+            raise ConfigError("backend.isam_extra_updates and live_extra_updates must be >= 0")
         if self.keyframes_per_variable < 1:
             raise ConfigError("backend.keyframes_per_variable must be 1 or more")
 
@@ -149,6 +159,34 @@ def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor) -> float:
     """Translation [m] by which the poses (T_map_keyframe per segment) miss a closure."""
     pred = inv_T(poses[c.seg_a][c.idx_a]) @ poses[c.seg_b][c.idx_b]
     return float(np.linalg.norm((inv_T(c.T_a_b) @ pred)[:3, 3]))
+
+
+def closure_residuals_m(poses: dict[str, np.ndarray], closures: list[ClosureFactor]) -> np.ndarray:
+    """(len(closures),) closure_residual_m of each closure, in one pass per segment.
+
+    The translation of T_a_b^-1 P_a^-1 P_b is R_ab^T (R_a^T (t_b - t_a) - t_ab), whose norm is
+    that of R_a^T (t_b - t_a) - t_ab: no 4x4 products. A live update's consistency rounds
+    evaluate tens of thousands of closures at city scale, where the loop of 4x4 inverses
+    and products took a sixth of the rounds."""
+    n = len(closures)
+    t_ab = np.empty((n, 3))
+    rows: dict[str, list[int]] = {}
+    idx = np.empty((2, n), dtype=np.int64)
+    for r, c in enumerate(closures):
+        t_ab[r] = c.T_a_b[:3, 3]
+        idx[0, r], idx[1, r] = c.idx_a, c.idx_b
+        rows.setdefault(c.seg_a, []).append(r)
+        rows.setdefault(c.seg_b, []).append(-1 - r)  # b's rows, told apart by their sign
+    P_a = np.empty((n, 4, 4))
+    t_b = np.empty((n, 3))
+    for seg, rs in rows.items():
+        P = poses[seg]
+        r = np.asarray(rs)
+        a, b = r[r >= 0], -1 - r[r < 0]
+        P_a[a] = P[idx[0, a]]
+        t_b[b] = P[idx[1, b], :3, 3]
+    local = np.einsum("nji,nj->ni", P_a[:, :3, :3], t_b - P_a[:, :3, 3])
+    return np.linalg.norm(local - t_ab, axis=1)
 
 
 def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
@@ -266,6 +304,7 @@ class _State:
         self.closures: set[tuple[str, int, str, int]] = set()
         self.factor_of: dict[tuple[str, int, str, int], int] = {}  # closure key -> its iSAM2 factor index
         self.live_steps = False  # a live update's step (a removal, early-stopped iterations) since the build
+        self.relinearizing = False  # a live step's iterations ended before one relinearized nothing
         self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
         self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
         self.group_slots: dict[str, int] = {}
@@ -331,8 +370,9 @@ class PoseGraphBackend:
         keyframe pair) keeps its first measurement; a rebuild uses the current ones.
         A closure that was in the graph and is not in ``closures`` (its overlap was
         contradicted) forces a rebuild, unless ``live_update`` (a live update's solve): then
-        iSAM2 removes its factor, as long as every segment stays tied to the gauge, and
-        the extra iterations after an incremental step stop at the first that
+        iSAM2 removes its factor, as long as every segment stays tied to the gauge, a
+        segment that joined the cluster is added, and the extra iterations after an
+        incremental step are at most ``live_extra_updates`` and stop at the first that
         relinearizes nothing. A live update's consistency rounds add and drop the same
         contradicted overlaps every update; at city scale a rebuild took 1-2 s per
         4,000 poses, and each of the five extra iterations nearly as long as the step.
@@ -476,13 +516,18 @@ class PoseGraphBackend:
             removed = sorted(st.closures - keys)
             remove_indices = [st.factor_of.pop(k) for k in removed]
             st.closures -= set(removed)
-            if graph.size() > 0 or remove_indices:
+            stepped = graph.size() > 0 or bool(remove_indices)
+            if stepped:
                 res = st.isam.update(graph, values, remove_indices)
                 new_indices = res.getNewFactorsIndices()
                 st.factor_of.update((key, int(new_indices[pos])) for pos, key in added)
-                for _ in range(self.config.isam_extra_updates):
-                    # further relinearization steps after a loop closes
+            if stepped or (live_update and st.relinearizing):
+                # further relinearization steps after a loop closes; a live update's go on at
+                # the next solve, new factors or not, until one relinearizes nothing
+                st.relinearizing = live_update
+                for _ in range(self.config.live_extra_updates if live_update else self.config.isam_extra_updates):
                     if st.isam.update().getVariablesRelinearized() == 0 and live_update:
+                        st.relinearizing = False
                         break
                 st.estimate = st.isam.calculateEstimate()
         else:
@@ -561,5 +606,5 @@ class PoseGraphBackend:
         T_map_group = {g: allT[np.searchsorted(keys, self._group_key(st, g))] for g in groups}
         for g, members in groups.items():
             poses.update((s, T_map_group[g] @ P) for s, P in members.items())
-        res = {c.key(): closure_residual_m(poses, c) for c in closures}
+        res = dict(zip([c.key() for c in closures], closure_residuals_m(poses, closures).tolist()))
         return ClusterSolution(T_map_odom, poses, res, T_map_group)

@@ -24,7 +24,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from automerge_core.geometry import inv_T
-from automerge_core.server.backend import BackendConfig, ClosureFactor, PoseGraphBackend, closure_residual_m
+from automerge_core.server.backend import (BackendConfig, ClosureFactor, PoseGraphBackend, closure_residual_m,
+                                           closure_residuals_m)
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.lcd import OverlapHypothesis
 from automerge_core.server.segments import SegmentArrays
@@ -196,9 +197,13 @@ class ClusterGraphs:
             if key in owner:
                 by_overlap.setdefault(owner[key], []).append(r)
         for j, f in link_factors.items():
-            link_residuals[j] = sol.residuals_m.get(f.key(), closure_residual_m(sol.poses, f))
-        for k, mine in left_out:  # judged by the poses the graph settled on
-            by_overlap[k] = [closure_residual_m(sol.poses, f) for f in mine]
+            link_residuals[j] = sol.residuals_m[f.key()] if f.key() in sol.residuals_m \
+                else closure_residual_m(sol.poses, f)
+        if left_out:  # judged by the poses the graph settled on
+            judged_r = closure_residuals_m(sol.poses, [f for _, mine in left_out for f in mine]).tolist()
+            at = 0
+            for k, mine in left_out:
+                by_overlap[k], at = judged_r[at: at + len(mine)], at + len(mine)
         for k, rs in by_overlap.items():
             residuals[k] = float(np.median(rs))
 
