@@ -27,9 +27,9 @@ variables warm-started where the spanning tree places them, their odometry and c
 new factors): at city scale a segment joins a 10,000-keyframe cluster every few updates,
 and a rebuild of it took seconds. When a segment leaves (a merge undone) or the frozen
 segments change, and outside live updates when a segment joins or the cluster took live
-steps (_rebuild_reason), the cluster is rebuilt: a fresh iSAM2 from a warm start (each segment placed by the
-cluster's spanning tree of overlaps), iterated ``rebuild_iterations`` times
-(Gauss-Newton steps with relinearization, QR factorization).
+steps (_rebuild_reason), the cluster is rebuilt: a fresh iSAM2 from a warm start (each
+segment placed by the cluster's spanning tree of overlaps), iterated
+``rebuild_iterations`` times (Gauss-Newton steps with relinearization, QR factorization).
 
 Fixed segments (map as a prior): segments whose poses the caller has frozen
 are constants, not variables. A closure to one of them becomes a robust prior
@@ -89,12 +89,13 @@ class BackendConfig:
     relinearize_threshold: iSAM2 relinearization threshold.
     isam_extra_updates: extra iSAM2 iterations after each incremental update
         (a closed loop needs a few relinearizations to converge).
-    live_extra_updates: the same after a live update's step. A live server steps every
-        cluster again at its next update (a second or so later), and each step
-        relinearizes what moved, so the iterations spread over the next updates instead
-        of delaying this one; the final, unbudgeted update rebuilds with
-        ``rebuild_iterations``. At city scale the five extra iterations were half of a
-        live update's consistency rounds (docs/results.md).
+    live_extra_updates: the same after a live update's step, at most (they stop at the
+        first that relinearizes nothing); iterations a step leaves to do go on at the
+        cluster's next solves, new factors or not. At city scale the five were half of a
+        live update's consistency rounds, but with one a segment that had just joined was
+        still metres off after its step, its closures were judged contradicted and it left
+        and rejoined its cluster update after update, and in a live demo two robots got no
+        shared-frame pose while they drove (docs/results.md); hence five.
     keyframes_per_variable: a pose variable every this many keyframes of a segment
         (1: every keyframe is one); see the module docstring.
     """
@@ -109,7 +110,7 @@ class BackendConfig:
     rebuild_iterations: int = 8
     relinearize_threshold: float = 0.01
     isam_extra_updates: int = 5
-    live_extra_updates: int = 1
+    live_extra_updates: int = 5
     keyframes_per_variable: int = 4
 
     def validate(self) -> None:
