@@ -182,8 +182,8 @@ def closure_residuals_m(poses: dict[str, np.ndarray], closures: list[ClosureFact
     t_b = np.empty((n, 3))
     for seg, rs in rows.items():
         P = poses[seg]
-        r = np.asarray(rs)
-        a, b = r[r >= 0], -1 - r[r < 0]
+        signed = np.asarray(rs)
+        a, b = signed[signed >= 0], -1 - signed[signed < 0]
         P_a[a] = P[idx[0, a]]
         t_b[b] = P[idx[1, b], :3, 3]
     local = np.einsum("nji,nj->ni", P_a[:, :3, :3], t_b - P_a[:, :3, 3])
