@@ -83,7 +83,7 @@
       rebuild_iterations: 8
       relinearize_threshold: 0.01
       isam_extra_updates: 5
-      live_extra_updates: 5           # at most, after a live (budgeted) update's step; what is left goes on at the next
+      live_extra_updates: 5           # at most, after a live (budgeted) update's step (1 left joining segments off)
       keyframes_per_variable: 4       # a pose variable every 4 keyframes (20 m); those between are interpolated
     store:
       synchronous: NORMAL

@@ -163,31 +163,6 @@ def test_a_segment_that_joins_a_cluster_is_added_to_its_isam2_in_a_live_update()
                 assert np.array_equal(final.poses[s], fresh.poses[s])
 
 
-def test_iterations_a_live_step_leaves_go_on_at_the_next_solves():
-    """With one extra iteration per live step (live_extra_updates=1), a warm start 2 m and
-    3 degrees off is not converged after the step; the next live solves, with nothing new,
-    go on iterating in the kept iSAM2 until one relinearizes nothing, and land where a
-    rebuild does."""
-    A, B = _two_segments(drift=0.001)
-    odom = {"A": _odom(A), "B": _odom(B)}
-    init = {"B": _warm_start(A, B)}
-    rebuilt = PoseGraphBackend().solve("A", odom, _closures(A, B), init)
-    inc = PoseGraphBackend(BackendConfig(live_extra_updates=1))
-    inc.solve("A", {"A": _odom(A, 60), "B": _odom(B, 20)}, [c for c in _closures(A, B) if c.idx_b < 20], init)
-    state = inc._states["A"]
-    sol = inc.solve("A", odom, _closures(A, B), init, live_update=True)
-    first = np.linalg.norm(sol.poses["B"][:, :3, 3] - rebuilt.poses["B"][:, :3, 3], axis=1).max()
-    for _ in range(8):
-        if not state.relinearizing:
-            break
-        sol = inc.solve("A", odom, _closures(A, B), init, live_update=True)
-    assert inc._states["A"] is state and not state.relinearizing
-    for s in ("A", "B"):
-        d = np.linalg.norm(sol.poses[s][:, :3, 3] - rebuilt.poses[s][:, :3, 3], axis=1)
-        assert d.max() < 0.02, (s, d.max())
-    assert first > 2 * max(0.02, d.max())  # (else this test shows nothing about the iterations going on)
-
-
 def test_a_removal_that_would_leave_a_segment_floating_rebuilds():
     A, B = _two_segments(drift=0.0)
     odom = {"A": _odom(A), "B": _odom(B)}

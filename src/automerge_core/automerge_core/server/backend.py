@@ -90,12 +90,12 @@ class BackendConfig:
     isam_extra_updates: extra iSAM2 iterations after each incremental update
         (a closed loop needs a few relinearizations to converge).
     live_extra_updates: the same after a live update's step, at most (they stop at the
-        first that relinearizes nothing); iterations a step leaves to do go on at the
-        cluster's next solves, new factors or not. At city scale the five were half of a
-        live update's consistency rounds, but with one a segment that had just joined was
-        still metres off after its step, its closures were judged contradicted and it left
-        and rejoined its cluster update after update, and in a live demo two robots got no
-        shared-frame pose while they drove (docs/results.md); hence five.
+        first that relinearizes nothing). At city scale the five were half of a live
+        update's consistency rounds, but with one (the rest left to the next updates'
+        steps) segments that had just joined stayed metres off, their closures were judged
+        contradicted, a segment left and rejoined its cluster update after update, and in
+        a live demo two robots got no shared-frame pose while they drove
+        (docs/results.md); hence five.
     keyframes_per_variable: a pose variable every this many keyframes of a segment
         (1: every keyframe is one); see the module docstring.
     """
@@ -305,7 +305,6 @@ class _State:
         self.closures: set[tuple[str, int, str, int]] = set()
         self.factor_of: dict[tuple[str, int, str, int], int] = {}  # closure key -> its iSAM2 factor index
         self.live_steps = False  # a live update's step (a removal, early-stopped iterations) since the build
-        self.relinearizing = False  # a live step's iterations ended before one relinearized nothing
         self.fixed: dict[str, int] = {}  # fixed segment -> keyframes
         self.groups: dict[str, dict[str, int]] = {}  # rigid group -> segment -> keyframes
         self.group_slots: dict[str, int] = {}
@@ -517,18 +516,13 @@ class PoseGraphBackend:
             removed = sorted(st.closures - keys)
             remove_indices = [st.factor_of.pop(k) for k in removed]
             st.closures -= set(removed)
-            stepped = graph.size() > 0 or bool(remove_indices)
-            if stepped:
+            if graph.size() > 0 or remove_indices:
                 res = st.isam.update(graph, values, remove_indices)
                 new_indices = res.getNewFactorsIndices()
                 st.factor_of.update((key, int(new_indices[pos])) for pos, key in added)
-            if stepped or (live_update and st.relinearizing):
-                # further relinearization steps after a loop closes; a live update's go on at
-                # the next solve, new factors or not, until one relinearizes nothing
-                st.relinearizing = live_update
                 for _ in range(self.config.live_extra_updates if live_update else self.config.isam_extra_updates):
+                    # further relinearization steps after a loop closes
                     if st.isam.update().getVariablesRelinearized() == 0 and live_update:
-                        st.relinearizing = False
                         break
                 st.estimate = st.isam.calculateEstimate()
         else:
