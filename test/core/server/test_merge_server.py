@@ -262,6 +262,57 @@ def test_a_live_update_keeps_a_contradicted_overlap_out_of_the_graphs(offline, m
     assert any(wrong_in(c) for c in seen) and status(once) == status(first)
 
 
+def _with_a_second_cluster(segs) -> dict:
+    """The scenario plus E, which follows D (2 m beside it): clusters A-B-C and D-E."""
+    T = segs["D"].T_world_kf
+    pD = np.column_stack([T[:, 0, 3], T[:, 1, 3], np.arctan2(T[:, 1, 0], T[:, 0, 0])])
+    rng = np.random.default_rng(5)
+    pE = continue_walk(rng, follow_path(pD, 3, len(pD), lateral_m=2.0, phase_m=1.5), 8)
+    return {**segs, "E": make_segment(world(), "E", pE, rng, stamp0_ns=5 * 10**12)}
+
+
+@pytest.mark.parametrize("budget_s", [0.0, 60.0])
+def test_a_round_takes_the_previous_solution_of_a_cluster_it_left_unchanged(offline, monkeypatch, budget_s):
+    """Clusters A-B-C (with the wrong overlap) and D-E: the round after the contradiction
+    solves A-B-C again and reuses D-E's solution, and the update's result is bit for bit
+    that of solving every cluster every round (ClusterGraphs.rounds left out), in a
+    one-shot and in a live (budgeted) update."""
+    import contextlib
+
+    from automerge_core.server.graph import ClusterGraphs
+
+    segs, ref = offline
+    wrong = min(ref.weights, key=ref.weights.get)
+    _corrupt_registration(monkeypatch, wrong)
+    segs = _with_a_second_cluster(segs)
+
+    def merged():
+        srv = MergeServer(ServerConfig())
+        for kf in _all_keyframes(segs):
+            srv.add_keyframe(kf)
+        return [srv.update(), srv.update(verify_budget_s=budget_s)]  # the second: nothing new
+
+    reusing = merged()
+    monkeypatch.setattr(ClusterGraphs, "rounds", lambda self: contextlib.nullcontext())
+    solving = merged()
+    first = reusing[0]
+    assert first.clusters == [["A", "B", "C"], ["D", "E"]]
+    assert {(o.seg_a, o.seg_b): o.status for o in first.overlaps}[wrong] == "contradicted"
+    assert first.graph_solves.get("reused", 0) >= 1 and "reused" not in solving[0].graph_solves
+    for r, s in zip(reusing, solving):
+        assert r.clusters == s.clusters and r.links == s.links and len(r.overlaps) == len(s.overlaps)
+        for a, b in zip(r.overlaps, s.overlaps):
+            for f in dataclasses.fields(a):
+                assert np.array_equal(getattr(a, f.name), getattr(b, f.name)), f.name
+        for seg in segs:
+            assert np.array_equal(r.T_map_odom[seg], s.T_map_odom[seg])
+            assert np.array_equal(r.poses[seg], s.poses[seg])
+        assert sum(r.graph_solves.values()) == sum(s.graph_solves.values())  # as many, some reused
+    for s in "BC":
+        assert placement_error_m(segs, "A", s, first.T_map_odom[s]) < 0.5
+    assert placement_error_m(segs, "D", "E", first.T_map_odom["E"]) < 0.5
+
+
 def test_a_segment_whose_registrations_disagree_is_held_out(offline, monkeypatch):
     """The same 10 m error on A-B: A's kept placement (A-C) outweighs the rejected one by
     only ~10 %, B's (B-C) by ~50 %. Under an ambiguity ratio between the two, A is held

@@ -17,8 +17,9 @@ cluster's graph stays the size of that many; the frozen poses are stored.
 
 from __future__ import annotations
 
+import contextlib
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -86,6 +87,8 @@ class ClusterGraphs:
         self.max_graph_overlaps_per_segment = max_graph_overlaps_per_segment
         self.max_optimized_segments = max_optimized_segments
         self.frozen: Frozen = store.frozen()
+        # inside rounds(): anchor -> (the inputs of its cluster's last solve, that solve's solution)
+        self._rounds: dict[str, tuple[tuple, GraphSolution]] | None = None
 
     def _odometry(self, seg: str) -> np.ndarray:
         s = self.segments[seg]
@@ -127,24 +130,62 @@ class ClusterGraphs:
                     T_map_odom[s] = np.eye(4)
                     poses[s] = self._odometry(s).copy()
                 continue
-            anchors.add(members[0])
-            edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster.get(c, [])]
-            only_judged = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in judged_of.get(c, [])]
-            self._solve_cluster(members, edges, T_map_odom, poses, residuals, frozen_out,
-                                links_of.get(c, {}), link_residuals, live_update, only_judged)
+            anchor = members[0]
+            anchors.add(anchor)
+            inputs = (tuple(members), tuple(per_cluster.get(c, [])), tuple(judged_of.get(c, [])),
+                      tuple(links_of.get(c, {})), live_update)
+            kept = self._rounds.get(anchor) if self._rounds is not None else None
+            if kept is not None and kept[0] == inputs:
+                out = kept[1]
+                self.backend.rebuilds["reused"] += 1  # (counted with the backend's solves)
+            else:
+                edges = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in per_cluster.get(c, [])]
+                only_judged = [(candidates[k].hypothesis, candidates[k].T_a_b, k) for k in judged_of.get(c, [])]
+                out = self._solve_cluster(members, edges, links_of.get(c, {}), live_update, only_judged)
+                if self._rounds is not None:
+                    self._rounds[anchor] = (inputs, out)
+            T_map_odom.update(out.T_map_odom)
+            poses.update(out.poses)
+            residuals.update(out.residuals_m)
+            link_residuals.update(out.link_residuals_m)
+            frozen_out.update(out.frozen)
         self.backend.keep_only(anchors)
+        if self._rounds is not None:
+            self._rounds = {a: v for a, v in self._rounds.items() if a in anchors}
         return GraphSolution(T_map_odom, poses, residuals, frozen_out, link_residuals)
+
+    @contextlib.contextmanager
+    def rounds(self) -> Iterator[None]:
+        """A scope of solves over one list of candidates and links (one update's
+        consistency rounds): inside it, a cluster whose inputs are those of its previous
+        solve (the same members, candidate, judged and link indices, and kind of update)
+        takes that solve's solution instead of solving again. That is exact: the cluster's
+        iSAM2 has not changed since (only its own solves change it, and its state is
+        dropped with the reuse when a round leaves the cluster out), and a solve with
+        nothing new only reads it (its one mark, a live update's, the previous solve in
+        the scope has set). The caller promises that the candidates, the links,
+        the segments' keyframes and the frozen segments do not change inside the scope.
+        A city-scale live update made 38-40 cluster solves over three or four rounds, most
+        of them of clusters the round had not changed."""
+        self._rounds = {}
+        try:
+            yield
+        finally:
+            self._rounds = None
 
     def _link_factor(self, ln: LinkEdge) -> ClosureFactor:
         """The link as a between-factor of seg_a's last keyframe and seg_b's first."""
         Ta, Tb = self._odometry(ln.seg_a), self._odometry(ln.seg_b)
         return ClosureFactor(ln.seg_a, len(Ta) - 1, ln.seg_b, 0, inv_T(Ta[-1]) @ ln.T_a_b @ Tb[0], ln.sigmas)
 
-    def _solve_cluster(self, members: list[str], edges: list[_Edge], T_map_odom: dict[str, np.ndarray],
-                       poses: dict[str, np.ndarray], residuals: dict[int, float], frozen_out: Frozen,
-                       links: dict[int, LinkEdge], link_residuals: dict[int, float],
-                       live_update: bool = False, judged: list[_Edge] | None = None) -> None:
+    def _solve_cluster(self, members: list[str], edges: list[_Edge], links: dict[int, LinkEdge],
+                       live_update: bool = False, judged: list[_Edge] | None = None) -> GraphSolution:
+        """One cluster's pose graph (its part of :meth:`solve`'s GraphSolution)."""
         anchor = members[0]
+        T_map_odom: dict[str, np.ndarray] = {}
+        residuals: dict[int, float] = {}
+        link_residuals: dict[int, float] = {}
+        frozen_out: Frozen = {}
         init, tree = _spanning_tree(anchor, members, edges, self.clustering, list(links.values()))
         in_graph = _graph_edges(edges, tree, self.max_graph_overlaps_per_segment, self.clustering)
         own, others = self._frozen_in(anchor, members)
@@ -189,7 +230,6 @@ class ClusterGraphs:
             G = sol.T_map_group[frame]
             held.update((s, (G @ T, sol.poses[s])) for s, (T, _) in segs.items())
         T_map_odom.update((s, T) for s, (T, _) in held.items())
-        poses.update(sol.poses)
         if held:
             frozen_out[anchor] = held
         by_overlap: dict[int, list[float]] = {}
@@ -206,6 +246,7 @@ class ClusterGraphs:
                 by_overlap[k], at = judged_r[at: at + len(mine)], at + len(mine)
         for k, rs in by_overlap.items():
             residuals[k] = float(np.median(rs))
+        return GraphSolution(T_map_odom, sol.poses, residuals, frozen_out, link_residuals)
 
     def _frozen_in(self, anchor: str, members: list[str]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], Frozen]:
         """The cluster's frozen segments, less those that grew or left: those in its

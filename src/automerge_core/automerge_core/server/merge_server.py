@@ -569,9 +569,11 @@ class MergeServer:
         solve = functools.partial(self.graphs.solve, live_update=live)
         probation = [k for k, c in enumerate(candidates) if c.accepted and _candidate_key(c) in self._probation] \
             if live else []
-        return consistency_rounds(segs, candidates, solve, cfg.clustering,
-                                  tolerance_m=cfg.consistency_tolerance_m, max_rounds=cfg.max_consistency_rounds,
-                                  ambiguity_ratio=cfg.ambiguity_ratio, links=self._link_edges, probation=probation)
+        with self.graphs.rounds():  # candidates, links and keyframes stay as they are inside
+            return consistency_rounds(segs, candidates, solve, cfg.clustering,
+                                      tolerance_m=cfg.consistency_tolerance_m,
+                                      max_rounds=cfg.max_consistency_rounds, ambiguity_ratio=cfg.ambiguity_ratio,
+                                      links=self._link_edges, probation=probation)
 
     def _settle_segments(self) -> None:
         """The keyframe counts of this update, against which the next tells what grew."""

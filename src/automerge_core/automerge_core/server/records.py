@@ -102,7 +102,9 @@ class MergeResult:
         "consistency" (of which "rebuild": cluster iSAM2s built afresh), "result", "total".
         Kept out of ``stats``, which depends on the keyframes only.
     graph_solves: the update's cluster solves by what they did: "incremental" (an iSAM2
-        step) or why the cluster was rebuilt (automerge_core.server.backend._rebuild_reason).
+        step), why the cluster was rebuilt (automerge_core.server.backend._rebuild_reason), or
+        "reused" (a later consistency round's with the inputs of the cluster's previous solve,
+        which takes that solution: automerge_core.server.graph.ClusterGraphs.rounds).
     verifications_deferred: hypotheses whose registration this update's budget left to
         the next (MergeServer.update's verify_budget_s; 0 when it had none).
     verifications_waiting: hypotheses of growing overlaps standing as last verified until
