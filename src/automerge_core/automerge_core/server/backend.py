@@ -320,6 +320,9 @@ class PoseGraphBackend:
         # and the seconds spent in rebuilds. Counted since construction; callers take differences.
         self.rebuilds: collections.Counter[str] = collections.Counter()
         self.rebuild_s = 0.0
+        # seconds of the extra iterations after incremental steps (at city scale most
+        # of the consistency rounds)
+        self.iterate_s = 0.0
 
     # -- noise models ---------------------------------------------------------------------
     def _noises(self):
@@ -520,10 +523,12 @@ class PoseGraphBackend:
                 res = st.isam.update(graph, values, remove_indices)
                 new_indices = res.getNewFactorsIndices()
                 st.factor_of.update((key, int(new_indices[pos])) for pos, key in added)
+                t_iterate = time.perf_counter()
                 for _ in range(self.config.live_extra_updates if live_update else self.config.isam_extra_updates):
                     # further relinearization steps after a loop closes
                     if st.isam.update().getVariablesRelinearized() == 0 and live_update:
                         break
+                self.iterate_s += time.perf_counter() - t_iterate
                 st.estimate = st.isam.calculateEstimate()
         else:
             st = _State()

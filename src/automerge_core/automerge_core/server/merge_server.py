@@ -406,7 +406,8 @@ class MergeServer:
             raise ValueError(f"verify_budget_s must be >= 0, not {verify_budget_s}")
         clock = _StepClock()
         backend = self.graphs.backend
-        solves_before, rebuild_s_before = collections.Counter(backend.rebuilds), backend.rebuild_s
+        solves_before, rebuild_s_before, iterate_s_before = \
+            collections.Counter(backend.rebuilds), backend.rebuild_s, backend.iterate_s
         self._revision += 1
         self.store.set_meta("revision", self._revision)
         segs = self._active()
@@ -436,7 +437,8 @@ class MergeServer:
         result.verifications_deferred = self.verifier.deferred
         result.verifications_waiting = self.verifier.waiting
         result.timings_s = {**clock.laps, "distinct": self.verifier.distinct_s, "icp": self.verifier.icp_s,
-                            "rebuild": backend.rebuild_s - rebuild_s_before, "total": clock.total()}
+                            "rebuild": backend.rebuild_s - rebuild_s_before,
+                            "iterate": backend.iterate_s - iterate_s_before, "total": clock.total()}
         result.graph_solves = dict(backend.rebuilds - solves_before)
         return result
 

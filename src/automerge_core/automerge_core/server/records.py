@@ -99,7 +99,8 @@ class MergeResult:
         restart): {"from", "to", "sigma_m", "accepted", "reason"} each.
     timings_s: wall time of the update's steps [s]: "match", "verify" (of which
         "distinct": the distinctiveness tests, and "icp": the sub-map registrations),
-        "consistency" (of which "rebuild": cluster iSAM2s built afresh), "result", "total".
+        "consistency" (of which "rebuild": cluster iSAM2s built afresh, and "iterate": the
+        extra iSAM2 iterations after incremental steps), "result", "total".
         Kept out of ``stats``, which depends on the keyframes only.
     graph_solves: the update's cluster solves by what they did: "incremental" (an iSAM2
         step), why the cluster was rebuilt (automerge_core.server.backend._rebuild_reason), or
