@@ -320,8 +320,8 @@ class PoseGraphBackend:
         # and the seconds spent in rebuilds. Counted since construction; callers take differences.
         self.rebuilds: collections.Counter[str] = collections.Counter()
         self.rebuild_s = 0.0
-        # seconds of the extra iterations after incremental steps (at city scale most
-        # of the consistency rounds)
+        # seconds of the extra iterations after incremental steps (past 20,000 keyframes of
+        # the city's live run, about half of the consistency rounds)
         self.iterate_s = 0.0
 
     # -- noise models ---------------------------------------------------------------------

@@ -165,8 +165,9 @@ class ClusterGraphs:
         nothing new only reads it (its one mark, a live update's, the previous solve in
         the scope has set). The caller promises that the candidates, the links,
         the segments' keyframes and the frozen segments do not change inside the scope.
-        A city-scale live update made 38-40 cluster solves over three or four rounds, most
-        of them of clusters the round had not changed."""
+        Past 20,000 keyframes of the city's live run it took 6.4 of a live update's 17.5
+        cluster solves; those had nothing new, so the time saved did not show
+        (docs/results.md)."""
         self._rounds = {}
         try:
             yield
