@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import random
 from pathlib import Path
@@ -15,6 +16,7 @@ from automerge_core.eval.synthetic import continue_walk, follow_path, make_segme
 from automerge_core.geometry import make_T
 from automerge_core.node_config import load_node_parameters
 from automerge_core.server.backend import PoseGraphBackend
+from automerge_core.server.graph import ClusterGraphs
 from automerge_core.server.merge_server import MergeResult, MergeServer, ServerConfig
 
 from automerge_core.testing.server_synth import placement_error_m, scenario, world
@@ -277,10 +279,6 @@ def test_a_round_takes_the_previous_solution_of_a_cluster_it_left_unchanged(offl
     solves A-B-C again and reuses D-E's solution, and the update's result is bit for bit
     that of solving every cluster every round (ClusterGraphs.rounds left out), in a
     one-shot and in a live (budgeted) update."""
-    import contextlib
-
-    from automerge_core.server.graph import ClusterGraphs
-
     segs, ref = offline
     wrong = min(ref.weights, key=ref.weights.get)
     _corrupt_registration(monkeypatch, wrong)

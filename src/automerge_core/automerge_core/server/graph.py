@@ -25,8 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from automerge_core.geometry import inv_T
-from automerge_core.server.backend import (BackendConfig, ClosureFactor, PoseGraphBackend, closure_residual_m,
-                                           closure_residuals_m)
+from automerge_core.server.backend import BackendConfig, ClosureFactor, PoseGraphBackend, closure_residuals_m
 from automerge_core.server.clustering import ClusteringConfig, overlap_weight
 from automerge_core.server.lcd import OverlapHypothesis
 from automerge_core.server.segments import SegmentArrays
@@ -206,20 +205,13 @@ class ClusterGraphs:
         owner: dict[tuple, int] = {}
         left_out: list[tuple[int, list[ClosureFactor]]] = []
         for h, T_a_b, k in edges:
-            Ta, Tb = self._odometry(h.seg_a), self._odometry(h.seg_b)
-            rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
-            mine = [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
-                    for m in factor_rows(len(h.idx_a), self.max_factors_per_overlap)]
+            mine = self._overlap_factors(h, T_a_b)
             if k not in in_graph:
                 left_out.append((k, mine))
                 continue
             factors += mine
             owner.update((f.key(), k) for f in mine)
-        for h, T_a_b, k in judged or []:  # evaluated only
-            Ta, Tb = self._odometry(h.seg_a), self._odometry(h.seg_b)
-            rel = inv_T(Ta[h.idx_a]) @ T_a_b @ Tb[h.idx_b]
-            left_out.append((k, [ClosureFactor(h.seg_a, int(h.idx_a[m]), h.seg_b, int(h.idx_b[m]), rel[m])
-                                 for m in factor_rows(len(h.idx_a), self.max_factors_per_overlap)]))
+        left_out += [(k, self._overlap_factors(h, T_a_b)) for h, T_a_b, k in judged or []]  # evaluated only
         link_factors = {j: self._link_factor(ln) for j, ln in links.items()}
         factors += link_factors.values()
         sol = self.backend.solve(anchor, odom, factors, init, {s: P for s, (_, P) in own.items()},
@@ -238,8 +230,7 @@ class ClusterGraphs:
             if key in owner:
                 by_overlap.setdefault(owner[key], []).append(r)
         for j, f in link_factors.items():
-            link_residuals[j] = sol.residuals_m[f.key()] if f.key() in sol.residuals_m \
-                else closure_residual_m(sol.poses, f)
+            link_residuals[j] = sol.residuals_m[f.key()]  # (the backend gives every closure's)
         if left_out:  # judged by the poses the graph settled on
             judged_r = closure_residuals_m(sol.poses, [f for _, mine in left_out for f in mine]).tolist()
             at = 0
@@ -248,6 +239,13 @@ class ClusterGraphs:
         for k, rs in by_overlap.items():
             residuals[k] = float(np.median(rs))
         return GraphSolution(T_map_odom, sol.poses, residuals, frozen_out, link_residuals)
+
+    def _overlap_factors(self, h: OverlapHypothesis, T_a_b: np.ndarray) -> list[ClosureFactor]:
+        """An overlap's closures: its factor_rows' matches, each T_kfA_kfB implied by T_a_b."""
+        rows = factor_rows(len(h.idx_a), self.max_factors_per_overlap)
+        ia, ib = h.idx_a[rows], h.idx_b[rows]
+        rel = inv_T(self._odometry(h.seg_a)[ia]) @ T_a_b @ self._odometry(h.seg_b)[ib]
+        return [ClosureFactor(h.seg_a, int(i), h.seg_b, int(j), T) for i, j, T in zip(ia, ib, rel)]
 
     def _frozen_in(self, anchor: str, members: list[str]) -> tuple[dict[str, tuple[np.ndarray, np.ndarray]], Frozen]:
         """The cluster's frozen segments, less those that grew or left: those in its
