@@ -2,6 +2,7 @@
 
     python bench/wire_bytes.py --work /tmp/eval_demo7 [--work DIR ...] [--descriptor-encoding float16]
                                [--recall-descriptors fused] [--resolution-m 0.01] [--zstd-level 3]
+                               [--max-points 8000]
     python bench/wire_bytes.py --held-out demo:99:hdl64 --held-out-cache /tmp/place_cache
 
 WORK is a folder of bench/eval_sim.py (simulated bags, ground truth and the agents'
@@ -30,6 +31,7 @@ descriptor as float32 and decoded from float16 and int8 (mean Recall@1). Asserts
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import pickle
 import sys
@@ -182,6 +184,25 @@ def _run_format(kfs: dict, wire: WireConfig | None, signed: bool) -> tuple[dict,
     return received, r, stats
 
 
+def _capped(kfs: dict, max_points: int) -> dict:
+    """The keyframes with their wire sub-maps cut to ``max_points`` as the agent would send
+    them with ``submap.wire_max_points`` at that (the cached copies are a uniform random
+    subset of the sub-map's voxel centroids already, so a further one is distributed as a
+    direct one would be; seeded by the keyframe index)."""
+    if max_points <= 0:
+        return kfs
+    out = {}
+    for name, ks in kfs.items():
+        out[name] = []
+        for k in ks:
+            pts = k.submap
+            if pts is not None and len(pts) > max_points:
+                keep = np.sort(np.random.default_rng(k.index).choice(len(pts), max_points, replace=False))
+                k = dataclasses.replace(k, submap=pts[keep])
+            out[name].append(k)
+    return out
+
+
 def _by_recording(received: dict) -> dict:
     out: dict[str, dict[str, int]] = {}
     for s, v in received.items():
@@ -221,6 +242,10 @@ def main() -> int:
                     help="the compact descriptor encoding (float16 or int8; default: the agent config's)")
     ap.add_argument("--resolution-m", type=float, default=WireConfig().geometry_resolution_m)
     ap.add_argument("--zstd-level", type=int, default=WireConfig().zstd_level)
+    ap.add_argument("--max-points", type=int, default=0,
+                    help="cap the cached wire sub-maps at this many points, a seeded random subset kept in "
+                         "order as the agent's SubmapBuilder.wire_copy takes it (submap.wire_max_points; "
+                         "0: as cached)")
     ap.add_argument("--signed", action="store_true", help="count a 32-byte HMAC on every descriptor")
     ap.add_argument("--recall-descriptors", default="",
                     help="comma-separated registry names whose recall is measured as well, recomputed from the "
@@ -249,7 +274,7 @@ def main() -> int:
             (args.held_out_cache / "wire_recall.json").write_text(json.dumps(held, indent=1) + "\n")
     all_out = {}
     for work in args.work:
-        kfs = pickle.loads((work / "keyframes.pkl").read_bytes())
+        kfs = _capped(pickle.loads((work / "keyframes.pkl").read_bytes()), args.max_points)
         gt = load_ground_truth(work)
         lengths = {s: gt.segments[s]["length_m"] for s in {n.split("#")[0] for n in kfs} if s in gt.segments}
         out: dict = {"recall": _recall(work), "quantization": _quantization(kfs, wire)}

@@ -120,8 +120,10 @@ def test_geometry_beyond_int16_is_refused_and_sent_as_pointcloud2():
         encode_geometry(wide, 0.01)
     with pytest.raises(WireRangeError):
         encode_geometry(np.array([[np.nan, 0.0, 0.0]]), 0.01)
-    assert pack_geometry(wide, WireConfig()) == (GEOMETRY_POINTCLOUD2, b"")  # the agent falls back
+    assert pack_geometry(wide, WireConfig(geometry_resolution_m=0.01)) == (GEOMETRY_POINTCLOUD2, b"")  # falls back
     assert pack_geometry(wide, WireConfig(geometry_resolution_m=0.05))[0] == GEOMETRY_INT16_ZSTD  # 3.3 km span
+    wider = np.array([[-2000.0, 0.0, 0.0], [2000.0, 0.0, 0.0]])
+    assert pack_geometry(wider, WireConfig()) == (GEOMETRY_POINTCLOUD2, b"")  # beyond the default's 3.3 km
     assert pack_geometry(_submap(10), WireConfig(geometry_encoding="pointcloud2")) == (GEOMETRY_POINTCLOUD2, b"")
 
 
