@@ -1,6 +1,7 @@
 """Sub-maps a live server asks the robots for, against a one-shot merge, on a replay of the agents' keyframes.
 
     python bench/replay_requests.py --work DIR [--descriptor D] [--order seg_02,seg_00,...] [--stagger-s 45]
+                                    [--wire-resolution-m 0.05]
 
 WORK is a folder of bench/eval_sim.py (its cached agent keyframes: keyframes.pkl, or
 keyframes_<model id>.pkl for --descriptor).
@@ -17,8 +18,10 @@ few sub-maps (demo seed 1, order 11: 142 against 141 live, 2026-12-18). It leave
 what the live node's timing does: its timer often updates without new keyframes (then no
 overlap waits for growth), the requests' round trips, a byte budget, and the two cores the
 server shares with the agents (so a change that merges earlier here may not live:
-docs/results.md, Sub-maps a live server asks for). The sub-maps are the agent's, not
-through the wire format.
+docs/results.md, Sub-maps a live server asks for). The keyframes are the agent's as
+cached, not through the wire format, unless --wire-resolution-m names a geometry step:
+then descriptors and sub-maps reach the server as the wire delivers them (the default
+WireConfig with that step, automerge_core.link.wire.as_received), as in the live demo.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from automerge_core.link.wire import WireConfig, as_received
 from automerge_core.server.loop import serve
 from automerge_core.server.merge_server import MergeResult, MergeServer
 
@@ -45,6 +49,8 @@ def main() -> int:
     ap.add_argument("--order-seed", type=int, default=0, help="seed of the random start order")
     ap.add_argument("--stagger-s", type=float, default=45.0, help="between consecutive starts (the demo's)")
     ap.add_argument("--update-every", type=int, default=2, help="keyframes between two live updates")
+    ap.add_argument("--wire-resolution-m", type=float, default=0.0,
+                    help="send the keyframes through the wire format at this geometry step [m] (0: as cached)")
     args = ap.parse_args()
 
     from automerge_core.agent.pipeline import DescriptorConfig
@@ -57,6 +63,10 @@ def main() -> int:
         named = f" --descriptor {args.descriptor}" if args.descriptor else ""
         raise SystemExit(f"{cache} is missing: run bench/eval_sim.py --work {args.work}{named} first")
     keyframes = pickle.loads(cache.read_bytes())
+    if args.wire_resolution_m > 0:
+        wire = WireConfig(geometry_resolution_m=args.wire_resolution_m)
+        wire.validate()
+        keyframes = {seg: [as_received(k, wire) for k in ks] for seg, ks in keyframes.items()}
     names = sorted(keyframes)
     order = args.order.split(",") if args.order else \
         [names[k] for k in np.random.default_rng(args.order_seed).permutation(len(names))]

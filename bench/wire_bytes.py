@@ -113,6 +113,20 @@ def _variants(kfs: dict) -> None:
                 else:
                     n = len(zstandard.ZstdCompressor(level=19 if "19" in name else 3).compress(data))
                 sizes.setdefault(name, []).append(n / len(p))
+            # the agent's 1 m voxels apart from the place inside them (what a step cannot drop)
+            cell = max(int(round(1.0 / r)), 1)
+            voxel = np.floor_divide(q, cell)
+            offset = q - cell * voxel
+            dv = np.diff(voxel, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int16).astype(np.int32)
+            offsets = offset.T.astype(np.uint8).tobytes()  # fewer than 100 steps per voxel at these steps
+            split = (len(zstandard.ZstdCompressor(level=3).compress(planes((dv << 1) ^ (dv >> 15))))
+                     + len(zstandard.ZstdCompressor(level=3).compress(offsets)))
+            sizes.setdefault("1 m voxels' differences and offsets apart, zstd 3", []).append(split / len(p))
+            entropy = 0.0
+            for axis in range(3):
+                f = np.bincount(offset[:, axis]) / len(p)
+                entropy -= float(np.sum(f[f > 0] * np.log2(f[f > 0])))
+            sizes.setdefault("order-0 entropy of the offsets alone", []).append(entropy / 8)
         print(f"  codec variants at {r} m ({len(subs)} sub-maps): " +
               "; ".join(f"{k} {np.mean(v):.2f}" for k, v in sizes.items()) + " B/point")
 
@@ -256,7 +270,8 @@ def main() -> int:
     ap.add_argument("--held-out-descriptors", default="fused,bev_spectrum")
     ap.add_argument("--held-out-cache", type=Path, default=None, help="cache of the simulated sub-map set")
     ap.add_argument("--max-queries", type=int, default=300, help="held-out queries at most")
-    ap.add_argument("--variants", action="store_true", help="also the geometry codec variants tried (B/point)")
+    ap.add_argument("--variants", action="store_true",
+                    help="also the geometry codec variants tried and the offsets' entropy (B/point)")
     args = ap.parse_args()
     wire = WireConfig(descriptor_encoding=args.descriptor_encoding, geometry_resolution_m=args.resolution_m,
                       zstd_level=args.zstd_level)
