@@ -223,3 +223,17 @@ def test_lag_is_seconds_behind_the_sensor_whatever_the_clock_offset() -> None:
     assert sync.lag_s(offset + 0.92) == pytest.approx(0.9, abs=1e-6)  # the head (scan 0) is 0.9 s old
     sync.pop(offset + 0.92)
     assert sync.lag_s(offset + 0.92) == pytest.approx(0.0, abs=1e-6)
+
+
+def test_a_sensor_that_falls_silent_is_no_lag() -> None:
+    """Once every scan is out, the lag is what the last one had when it went out: the
+    stream ending (or the driver stopping) does not make the agent look behind."""
+    sync = SensorSync(_cfg(expect_imu=False))
+    for k in range(10):
+        sync.add_scan(_scan(k), k * 0.1 + 0.02)
+    sync.pop(1.5)  # processed late: the last scan (stamp 0.9 s) went out 0.58 s after it arrived
+    assert not sync.waiting_scans
+    assert sync.lag_s(1.5) == pytest.approx(0.58, abs=1e-6)
+    assert sync.lag_s(31.5) == pytest.approx(0.58, abs=1e-6)  # 30 s of silence later
+    sync.add_scan(_scan(400), 40.02)  # the sensor again (stamp 40 s): a waiting scan's age counts
+    assert sync.lag_s(40.52) == pytest.approx(0.5, abs=1e-6)

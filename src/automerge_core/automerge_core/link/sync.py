@@ -152,6 +152,7 @@ class SensorSync:
         self._newest_scan_ns: int | None = None
         self._latency_floor_s: float | None = None  # min over scans of (arrival - stamp)
         self._last_scan_out_ns: int | None = None
+        self._last_scan_out_s: float | None = None  # when it went out (pop's now_s)
         self._shedding = False
         self._shed_next = False
 
@@ -189,12 +190,21 @@ class SensorSync:
 
     def lag_s(self, now_s: float) -> float:
         """Seconds the agent is behind its sensor: the age now of the oldest scan not yet
-        processed (the last one released, when none waits), less the smallest latency seen
-        (which absorbs any offset between the sensor's clock and ours)."""
-        stamp = self._scans[0].scan.stamp_ns if self._scans else self._last_scan_out_ns
-        if stamp is None or self._latency_floor_s is None:
+        processed, less the smallest latency seen (which absorbs any offset between the
+        sensor's clock and ours). When none waits, the age the last released scan had when
+        it went out: a sensor that fell silent (a bag that ended, a driver that stopped) is
+        no lag, and counting the silence made an idle agent report itself behind (the
+        demo's last diagnostics, 30 s after each stream's end, read 30 s too much)."""
+        if self._latency_floor_s is None:
             return 0.0
-        return max(0.0, now_s - stamp * 1e-9 - self._latency_floor_s)
+        if self._scans:
+            stamp, at_s = self._scans[0].scan.stamp_ns, now_s
+        elif self._last_scan_out_ns is not None:
+            stamp = self._last_scan_out_ns
+            at_s = now_s if self._last_scan_out_s is None else self._last_scan_out_s
+        else:
+            return 0.0
+        return max(0.0, at_s - stamp * 1e-9 - self._latency_floor_s)
 
     def pop(self, now_s: float | None = None, *, max_scans: int | None = None) -> list[ImuSample | Scan]:
         """The items ready now, in pipeline order (at most ``max_scans`` scans)."""
@@ -206,7 +216,7 @@ class SensorSync:
             if verdict == "wait":
                 break
             self._scans.popleft()
-            self._last_scan_out_ns = head.scan.stamp_ns
+            self._last_scan_out_ns, self._last_scan_out_s = head.scan.stamp_ns, now_s
             self._release_imu(head.horizon_ns, out)
             if verdict not in ("covered", "no_imu_expected"):
                 self.stats["scans_without_imu"] += 1
