@@ -122,12 +122,13 @@ class WireConfig:
         about 2.2 bytes per point at 5 cm) or "pointcloud2" (float32 x, y, z: 12 bytes per point).
     geometry_resolution_m: quantization step of the geometry [m]; a point moves by at most
         half of it per axis. 5 cm (2.5 cm at most, 1.4 cm RMS per axis) is a twentieth of the
-        1 m voxels of the sent sub-maps and of the registration's finest correspondence
-        distance (0.6 m); it does not thin the points (the fitness test counts neighbours
-        within that distance, so fewer points would change verdicts; a coarser step does
-        not). Each halving of the step costs 3 bits per point: 3.1 bytes at 1 cm, 2.7 at
-        2 cm, 2.2 at 5 cm; on four simulated cities 5 cm left the clusters and closures as
-        they were at 1 cm and the merged ATE within 1 % (docs/results.md, Wire format).
+        1 m voxels of the sent sub-maps and a twelfth of the registration's finest
+        correspondence distance (0.6 m), and it thins nothing (the fitness test counts
+        neighbours within that distance: fewer points would change verdicts, a coarser step
+        does not). Each halving of the step saves 3 bits per point: 3.1 bytes at 1 cm, 2.7 at
+        2 cm, 2.2 at 5 cm. On five simulated cities 5 cm left the clusters and closures as
+        they were at 1 cm and the merged ATE within 1 % of float32 (docs/results.md, Wire
+        format).
     zstd_level: zstd compression level (1-22) of the geometry. Level 3 takes 0.5 ms per
         8,000-point sub-map; 19 saves 2 % more for 10 ms.
     """
