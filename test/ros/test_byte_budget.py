@@ -18,7 +18,12 @@ from automerge_msgs.msg import KeyframeGeometry, KeyframeGeometryRequest, Submap
 from automerge_ros import qos  # noqa: E402
 from ros.procs import spawn, stop_process, tail  # noqa: E402
 
-RATE_BPS, BURST_B = 20_000, 20_000  # sub-maps are about 26 kB in the compact wire format
+# Sub-maps are about 18 kB in the compact wire format (5 cm): a full bucket of less than one
+# lets one go at once (a message goes on a positive balance), and the rest wait for the rate.
+# The ten asked for then take about 15 s to drain, well above the agent's own gaps between
+# keyframes (up to 6 s on this drive: it catches up in bursts), so a descriptor stuck behind
+# the geometry shows; the leases outlast the drain.
+RATE_BPS, BURST_B, LEASE_S = 12_000, 10_000, 60.0
 
 
 def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_dataset, ros_domain, repo_root,
@@ -45,7 +50,8 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
         agent = spawn(["automerge_agent", "--ros-args", "-r", f"__ns:=/{seg}",
                        "--params-file", str(repo_root / "config" / "agent.yaml"), "-p", "idle_flush_s:=2.0",
                        "-p", "sensors_reliable:=true", "-p", f"budget.bytes_per_s:={float(RATE_BPS)}",
-                       "-p", f"budget.burst_bytes:={BURST_B}"], tmp_path / "agent.log")
+                       "-p", f"budget.burst_bytes:={BURST_B}", "-p", f"budget.geometry_lease_s:={LEASE_S}"],
+                      tmp_path / "agent.log")
         time.sleep(3.0)
         player = spawn(["automerge_player", "--ros-args", "-r", f"__ns:=/{seg}", "-p", f"bag:={tiny_dataset / seg}",
                         "-p", "rate:=1.0", "-p", "topics:=[/points, /imu]"], tmp_path / "player.log")
@@ -57,7 +63,7 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
             return cond()
 
         # halfway through the drive, ask for the sub-maps of the first ten keyframes: about
-        # about 260 kB, many seconds of budget, while the drive goes on making descriptors
+        # about 185 kB, many seconds of budget, while the drive goes on making descriptors
         assert spin_until(lambda: sum(k == "descriptor" for _, k, _, _ in arrivals) >= 10, 120), \
             tail(tmp_path / "agent.log")
         asked_at = time.monotonic()

@@ -95,7 +95,7 @@ def test_compact_geometry_decodes_to_the_same_points_and_malformed_is_rejected()
     assert old.encoding == 0 and len(old.payload) == 0 and old.points.width == 8000
     assert new.encoding == 1 and new.points.width == 0 and len(new.points.data) == 0
     assert serialized_size(new) < 0.4 * serialized_size(old)
-    for msg, tol in ((old, 0.0), (new, 0.005 + 1e-5)):
+    for msg, tol in ((old, 0.0), (new, WireConfig().geometry_resolution_m / 2 + 1e-5)):  # half a step
         back = msg_to_geometry(deserialize_message(serialize_message(msg), KeyframeGeometry))
         assert back.shape == pts.shape and np.max(np.abs(back - pts)) <= tol
     broken = deserialize_message(serialize_message(new), KeyframeGeometry)
@@ -105,7 +105,7 @@ def test_compact_geometry_decodes_to_the_same_points_and_malformed_is_rejected()
     broken.encoding = 5
     with pytest.raises(Rejection, match="bad_encoding"):
         msg_to_geometry(broken)
-    wide = np.array([[-400.0, 0.0, 0.0], [400.0, 1.0, 0.0]], np.float32)  # beyond int16 at 1 cm
+    wide = np.array([[-2000.0, 0.0, 0.0], [2000.0, 1.0, 0.0]], np.float32)  # beyond int16 at 5 cm (3.3 km)
     fallback = geometry_to_msg(wide, "robot1", "robot1", 4, 10**9, "robot1/lidar", WireConfig())
     assert fallback.encoding == 0 and np.array_equal(msg_to_geometry(fallback), wide)
 

@@ -94,7 +94,7 @@ def test_server_node_merges_compact_and_old_formats(ros_domain, repo_root, tmp_p
         points, sent = store.get_geometry(seg, index), keyframes[(seg, index)].submap
         compact = FORMATS[seg][1] is not None
         assert points.shape == sent.shape
-        assert np.max(np.abs(points - sent)) <= (0.005 + 1e-5 if compact else 0.0)
+        assert np.max(np.abs(points - sent)) <= (WireConfig().geometry_resolution_m / 2 + 1e-5 if compact else 0.0)
 
 
 def _clusters(s: MergeStatus) -> list[list[str]]:
