@@ -40,6 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
+from automerge_core.agent.submap import random_subset
 from automerge_core.eval.evaluate import bytes_per_km
 from automerge_core.link.segment_ids import agent_of
 from automerge_core.link.wire import WireConfig, decode_descriptor, decode_geometry, encode_descriptor, encode_geometry
@@ -94,13 +95,17 @@ def _variants(kfs: dict) -> None:
     def planes(u: np.ndarray) -> bytes:
         return np.ascontiguousarray(u.astype("<u2").T).view(np.uint8).reshape(3, -1, 2).transpose(0, 2, 1).tobytes()
 
+    def zigzag_differences(codes: np.ndarray) -> np.ndarray:
+        """Consecutive codes' differences modulo 2**16, zigzag-coded (the wire format's step)."""
+        d = np.diff(codes, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int16).astype(np.int32)
+        return (d << 1) ^ (d >> 15)
+
     for r in (0.01, 0.02, 0.05):
         sizes: dict[str, list[float]] = {}
         for p in subs:
             q = np.rint(p.astype(np.float64) / r).astype(np.int64)
             u = q - q.min(axis=0)
-            d = np.diff(u, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int16).astype(np.int32)
-            zz = (d << 1) ^ (d >> 15)
+            zz = zigzag_differences(u)
             for name, data in (("int16, zstd 3", u.astype("<u2").tobytes()),
                                ("int16 byte planes, zstd 3", planes(u)),
                                ("differences, byte planes, lz4", None),
@@ -117,9 +122,8 @@ def _variants(kfs: dict) -> None:
             cell = max(int(round(1.0 / r)), 1)
             voxel = np.floor_divide(q, cell)
             offset = q - cell * voxel
-            dv = np.diff(voxel, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int16).astype(np.int32)
             offsets = offset.T.astype(np.uint8).tobytes()  # fewer than 100 steps per voxel at these steps
-            split = (len(zstandard.ZstdCompressor(level=3).compress(planes((dv << 1) ^ (dv >> 15))))
+            split = (len(zstandard.ZstdCompressor(level=3).compress(planes(zigzag_differences(voxel))))
                      + len(zstandard.ZstdCompressor(level=3).compress(offsets)))
             sizes.setdefault("1 m voxels' differences and offsets apart, zstd 3", []).append(split / len(p))
             entropy = 0.0
@@ -199,22 +203,17 @@ def _run_format(kfs: dict, wire: WireConfig | None, signed: bool) -> tuple[dict,
 
 
 def _capped(kfs: dict, max_points: int) -> dict:
-    """The keyframes with their wire sub-maps cut to ``max_points`` as the agent would send
-    them with ``submap.wire_max_points`` at that (the cached copies are a uniform random
-    subset of the sub-map's voxel centroids already, so a further one is distributed as a
-    direct one would be; seeded by the keyframe index)."""
+    """The keyframes with their wire sub-maps cut to ``max_points`` by the agent's own
+    subset (submap.random_subset, seeded by the keyframe index as SubmapBuilder.wire_copy
+    is): the cached copies are a uniform random subset of the sub-map's voxel centroids
+    already, so a further one is distributed as the agent's would be with
+    ``submap.wire_max_points`` at that."""
     if max_points <= 0:
         return kfs
-    out = {}
-    for name, ks in kfs.items():
-        out[name] = []
-        for k in ks:
-            pts = k.submap
-            if pts is not None and len(pts) > max_points:
-                keep = np.sort(np.random.default_rng(k.index).choice(len(pts), max_points, replace=False))
-                k = dataclasses.replace(k, submap=pts[keep])
-            out[name].append(k)
-    return out
+    def cut(k):
+        return k if k.submap is None else dataclasses.replace(k, submap=random_subset(k.submap, max_points, k.index))
+
+    return {name: [cut(k) for k in ks] for name, ks in kfs.items()}
 
 
 def _by_recording(received: dict) -> dict:

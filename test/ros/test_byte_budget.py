@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import time
+from collections import Counter
 
 import pytest
 
@@ -83,9 +84,12 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
     geometry = sorted((a for a in arrivals if a[1] == "geometry"), key=lambda a: a[0])
     descriptors = [a for a in arrivals if a[1] == "descriptor"]
     # every sub-map asked for arrives; the repeated request re-queues only what had already
-    # gone (the first, sent at once from the full bucket), not the copies still waiting
+    # gone (the first one or two, by when the agent took the repeat), not the copies still
+    # waiting: those sent twice are a prefix of the request, the rest went once
     assert sorted(set(a[3] for a in geometry)) == list(range(10))
-    assert len(geometry) <= 11, sorted(a[3] for a in geometry)
+    sent = Counter(a[3] for a in geometry)
+    twice = sorted(i for i, n in sent.items() if n == 2)
+    assert max(sent.values()) <= 2 and twice == list(range(len(twice))) and len(twice) <= 3, sorted(sent.items())
     assert sorted(a[3] for a in descriptors) == list(range(len(descriptors))), "every descriptor, once"
     assert int(diag["keyframes_sent"]) == len(descriptors)
     # The bucket: over any stretch from the first arrival, the bytes are at most the burst,

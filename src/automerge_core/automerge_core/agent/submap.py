@@ -108,6 +108,14 @@ def voxel_downsample(points: np.ndarray, voxel_m: float) -> np.ndarray:
     return (sums / counts[:, None]).astype(points.dtype, copy=False)
 
 
+def random_subset(points: np.ndarray, max_points: int, seed: int) -> np.ndarray:
+    """At most ``max_points`` of ``points``: a seeded uniform random subset in their order
+    (voxel-key order stays, which the wire format's differences rely on)."""
+    if len(points) <= max_points:
+        return points
+    return points[np.sort(np.random.default_rng(seed).choice(len(points), max_points, replace=False))]
+
+
 def _group_sums(keys: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     order = np.argsort(keys, kind="stable")
     k = keys[order]
@@ -327,10 +335,7 @@ class SubmapBuilder:
     def wire_copy(self, submap: np.ndarray, seed: int = 0) -> np.ndarray:
         """The downsampled copy sent on geometry requests (float32, at most wire_max_points)."""
         c = self.config
-        w = voxel_downsample(submap.astype(np.float64), c.wire_voxel_m)
-        if len(w) > c.wire_max_points:
-            idx = np.random.default_rng(seed).choice(len(w), c.wire_max_points, replace=False)
-            w = w[np.sort(idx)]
+        w = random_subset(voxel_downsample(submap.astype(np.float64), c.wire_voxel_m), c.wire_max_points, seed)
         return w.astype(np.float32)
 
 
