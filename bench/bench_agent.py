@@ -27,10 +27,12 @@ from automerge_core.agent.pipeline import AgentConfig, AgentPipeline, run_agent_
 from automerge_core.link.wire import WireConfig, encode_descriptor, encode_geometry
 
 # Serialized (CDR) bytes beyond the payloads, measured with automerge_ros.conversions.serialized_size
-# (the server node's accounting): a SubmapDescriptor's header, ids, pose, distance, model, the
-# segment link's PoseWithCovariance (344 B, sent on every keyframe), an empty HMAC; a
-# KeyframeGeometry's header and ids with its PointCloud2 (fields x, y, z) or empty cloud.
-_DESCRIPTOR_FIXED_BYTES = 524
+# (the server node's accounting), for the ids of a robot named "robot1": a SubmapDescriptor's header,
+# ids, pose, distance, model, an empty segment link and an empty HMAC (180-183 B with alignment);
+# before 2026-12-24 the segment link was a PoseWithCovariance on every keyframe (+344 B, the "before"
+# column). A KeyframeGeometry's header and ids with its PointCloud2 (fields x, y, z) or empty cloud.
+_DESCRIPTOR_FIXED_BYTES = 182
+_DESCRIPTOR_FIXED_BYTES_BEFORE = _DESCRIPTOR_FIXED_BYTES + 344
 _POINTCLOUD2_FIXED_BYTES = 184
 _COMPACT_GEOMETRY_FIXED_BYTES = 124
 
@@ -79,7 +81,7 @@ def main() -> int:
     compute = sum(t.values())
     km = max(pipe.distance_m, 1e-9) / 1000.0
     wire = WireConfig()
-    desc_before = sum(_DESCRIPTOR_FIXED_BYTES + 4 * k.descriptor.size for k in kfs)
+    desc_before = sum(_DESCRIPTOR_FIXED_BYTES_BEFORE + 4 * k.descriptor.size for k in kfs)
     geo_before = args.request_fraction * sum(_POINTCLOUD2_FIXED_BYTES + 12 * len(k.submap) for k in kfs)
     encoded = [encode_descriptor(k.descriptor, wire.descriptor_encoding) for k in kfs]
     desc_bytes = sum(_DESCRIPTOR_FIXED_BYTES + 4 * len(values) + len(payload) for _, values, payload in encoded)

@@ -29,7 +29,7 @@ def test_link_round_trip_and_signature():
     np.testing.assert_allclose(back.link.sigmas, link.sigmas, rtol=1e-9)
     tag = descriptor_tag(KEY, **descriptor_fields(msg))
     assert verify_tag(KEY, tag, **descriptor_fields(msg))
-    msg.link_t_prev_odom.pose.position.x = 41.0  # a changed link fails the tag
+    msg.link_t_prev_odom[0].pose.position.x = 41.0  # a changed link fails the tag
     assert not verify_tag(KEY, tag, **descriptor_fields(msg))
 
 
@@ -39,6 +39,26 @@ def test_unlinked_keyframe_signs_as_before_links():
     fields = descriptor_fields(msg)
     assert "link_from_segment" not in fields  # the v1 encoding: old agents' tags still verify
     assert descriptor_tag(KEY, **fields) == descriptor_tag(KEY, **fields, link_from_segment="")
+
+
+def test_the_link_travels_only_on_the_keyframe_that_has_one():
+    """An unlinked keyframe carries no PoseWithCovariance on the wire (an empty sequence); a linked
+    one survives serialization; a link without its pose is refused with a clear error."""
+    from rclpy.serialization import deserialize_message, serialize_message
+
+    from automerge_msgs.msg import SubmapDescriptor
+
+    link = SegmentLink("robot1", make_T(rot_z(0.3), [40.0, -2.0, 0.5]), np.array([0.01, 0.02, 0.3, 1.5, 2.5, 0.5]))
+    plain, linked = (keyframe_to_msg(_kf(x), "robot1", "robot1/odom") for x in (None, link))
+    assert len(plain.link_t_prev_odom) == 0 and len(linked.link_t_prev_odom) == 1
+    n_plain, n_linked = len(serialize_message(plain)), len(serialize_message(linked))
+    assert n_linked - n_plain >= 344  # a PoseWithCovariance: 43 float64, only where a link is
+    back = msg_to_keyframe(deserialize_message(serialize_message(linked), SubmapDescriptor))
+    assert back.link is not None
+    np.testing.assert_allclose(back.link.T_prev_odom, link.T_prev_odom, atol=1e-9)
+    plain.link_from_segment = "robot1"  # a name without its pose
+    with pytest.raises(ValueError, match="without its pose"):
+        msg_to_keyframe(plain)
 
 
 # -- the compact wire format (automerge_core.link.wire) ---------------------------------------

@@ -49,8 +49,11 @@ string link_from_segment
 # Pose of this segment's odometry frame in link_from_segment's odometry frame, as the
 # motion model predicts it; covariance row-major 6x6 in this segment's frame, order
 # (x, y, z, rot x, rot y, rot z) as in geometry_msgs/PoseWithCovariance (diagonal).
-# Unused when link_from_segment is empty.
-geometry_msgs/PoseWithCovariance link_t_prev_odom
+# One element when link_from_segment is set, none otherwise: an optional field, so that
+# the 344 bytes of a PoseWithCovariance travel only on the one keyframe that needs them
+# (an empty sequence is 4 bytes). Until 2026-12-24 it was a plain PoseWithCovariance,
+# sent empty on every keyframe.
+geometry_msgs/PoseWithCovariance[<=1] link_t_prev_odom
 
 # Wire format of the descriptor (automerge_core.link.wire): how a server tells the
 # formats apart. 0 is the format from before encodings existed, so a message that never

@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 from builtin_interfaces.msg import Time
-from geometry_msgs.msg import Pose, TransformStamped
+from geometry_msgs.msg import Pose, PoseWithCovariance, TransformStamped
 from sensor_msgs.msg import Imu, PointCloud2, PointField
 
 from automerge_core.geometry import T_to_xyz_quat, xyz_quat_to_T
@@ -147,8 +147,10 @@ def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str,
     msg.yaw_hint_rad = float(kf.yaw_hint_rad)
     if kf.link is not None:
         msg.link_from_segment = kf.link.from_segment
-        msg.link_t_prev_odom.pose = T_to_pose(kf.link.T_prev_odom)
-        msg.link_t_prev_odom.covariance = _link_covariance(np.asarray(kf.link.sigmas, dtype=np.float64))
+        link = PoseWithCovariance()
+        link.pose = T_to_pose(kf.link.T_prev_odom)
+        link.covariance = _link_covariance(np.asarray(kf.link.sigmas, dtype=np.float64))
+        msg.link_t_prev_odom = [link]
     return msg
 
 
@@ -158,15 +160,23 @@ def _link_covariance(sigmas: np.ndarray) -> np.ndarray:
     return np.diag(np.r_[sigmas[3:], sigmas[:3]] ** 2).ravel()
 
 
+def _link_pose_of(msg: SubmapDescriptor) -> PoseWithCovariance:
+    """The one PoseWithCovariance of a message whose link_from_segment is set; ValueError without it."""
+    if len(msg.link_t_prev_odom) != 1:
+        raise ValueError(f"segment link from {msg.link_from_segment!r} without its pose (link_t_prev_odom is empty)")
+    return msg.link_t_prev_odom[0]
+
+
 def _link_of(msg: SubmapDescriptor) -> SegmentLink | None:
     if not msg.link_from_segment:
         return None
-    cov = np.asarray(msg.link_t_prev_odom.covariance, dtype=np.float64).reshape(6, 6)
+    link = _link_pose_of(msg)
+    cov = np.asarray(link.covariance, dtype=np.float64).reshape(6, 6)
     var = np.diag(cov)
     if not np.all(np.isfinite(var)) or np.any(var <= 0):
         raise ValueError("link covariance has a non-positive or non-finite variance")
     sig = np.sqrt(var)
-    return SegmentLink(msg.link_from_segment, pose_to_T(msg.link_t_prev_odom.pose), np.r_[sig[3:], sig[:3]])
+    return SegmentLink(msg.link_from_segment, pose_to_T(link.pose), np.r_[sig[3:], sig[:3]])
 
 
 def descriptor_fields(msg: SubmapDescriptor) -> dict:
@@ -190,9 +200,10 @@ def _wire_fields(msg: SubmapDescriptor) -> dict:
 def _link_fields(msg: SubmapDescriptor) -> dict:
     if not msg.link_from_segment:
         return {}
-    lp, lq = msg.link_t_prev_odom.pose.position, msg.link_t_prev_odom.pose.orientation
+    link = _link_pose_of(msg)
+    lp, lq = link.pose.position, link.pose.orientation
     return {"link_from_segment": msg.link_from_segment, "link_pose": (lp.x, lp.y, lp.z, lq.x, lq.y, lq.z, lq.w),
-            "link_covariance": [float(v) for v in msg.link_t_prev_odom.covariance]}
+            "link_covariance": [float(v) for v in link.covariance]}
 
 
 def check_agent_id(agent_id: str) -> str:
