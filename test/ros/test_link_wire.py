@@ -125,7 +125,8 @@ def test_compact_geometry_decodes_to_the_same_points_and_malformed_is_rejected()
     broken.encoding = 5
     with pytest.raises(Rejection, match="bad_encoding"):
         msg_to_geometry(broken)
-    wide = np.array([[-2000.0, 0.0, 0.0], [2000.0, 1.0, 0.0]], np.float32)  # beyond int16 at 5 cm (3.3 km)
+    half_span_m = 0.6 * 65534 * WireConfig().geometry_resolution_m  # beyond int16 at the default step
+    wide = np.array([[-half_span_m, 0.0, 0.0], [half_span_m, 1.0, 0.0]], np.float32)
     fallback = geometry_to_msg(wide, "robot1", "robot1", 4, 10**9, "robot1/lidar", WireConfig())
     assert fallback.encoding == 0 and np.array_equal(msg_to_geometry(fallback), wide)
 

@@ -20,9 +20,10 @@ sensor_msgs/PointCloud2 points
 #     [m], 3 x int32 origin in units of the resolution) and one zstd frame of 6 * count
 #     bytes: per axis (x, y, z), the differences of consecutive points' int16 codes
 #     (modulo 2^16, zigzag-coded), as a plane of low bytes then a plane of high bytes.
-#     Point k is (origin + code_k) * resolution: within half a resolution step (5 cm by
-#     default, so 2.5 cm) of the agent's point per axis; about 2.2 bytes per point at
-#     5 cm, 3.1 at 1 cm. The resolution is in each payload: a server reads any step.
+#     Point k is (origin + code_k) * resolution: within half a resolution step (10 cm by
+#     default, so 5 cm) of the agent's point per axis; about 1.8 bytes per point at
+#     10 cm, 2.2 at 5 cm, 3.1 at 1 cm. The resolution is in each payload: a server reads
+#     any step.
 uint8 GEOMETRY_POINTCLOUD2=0
 uint8 GEOMETRY_INT16_ZSTD=1
 uint8 encoding

@@ -122,8 +122,9 @@ def test_geometry_beyond_int16_is_refused_and_sent_as_pointcloud2():
         encode_geometry(np.array([[np.nan, 0.0, 0.0]]), 0.01)
     assert pack_geometry(wide, WireConfig(geometry_resolution_m=0.01)) == (GEOMETRY_POINTCLOUD2, b"")  # falls back
     assert pack_geometry(wide, WireConfig(geometry_resolution_m=0.05))[0] == GEOMETRY_INT16_ZSTD  # 3.3 km span
-    wider = np.array([[-2000.0, 0.0, 0.0], [2000.0, 0.0, 0.0]])
-    assert pack_geometry(wider, WireConfig()) == (GEOMETRY_POINTCLOUD2, b"")  # beyond the default's 3.3 km
+    half_span_m = 0.6 * 65534 * WireConfig().geometry_resolution_m  # 1.2 times what int16 spans at the default step
+    wider = np.array([[-half_span_m, 0.0, 0.0], [half_span_m, 0.0, 0.0]])
+    assert pack_geometry(wider, WireConfig()) == (GEOMETRY_POINTCLOUD2, b"")  # beyond the default's 6.5 km
     assert pack_geometry(_submap(10), WireConfig(geometry_encoding="pointcloud2")) == (GEOMETRY_POINTCLOUD2, b"")
 
 

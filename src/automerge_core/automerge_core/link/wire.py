@@ -40,10 +40,10 @@ Keyframe geometry (``KeyframeGeometry.encoding``; the payload in ``payload``, ``
     differences, 5.4 with neither; lz4 3.8. What is left is mostly the points' place inside
     their voxels, which is close to uniform (its order-0 entropy alone is 2.4 bytes per
     point at 1 cm), so no codec gains much more at a given step; the step is what sets the
-    size (:class:`WireConfig`: 5 cm by default, 2.2 bytes per point). Quantizing to 5 cm
-    moves a point by at most 2.5 cm per axis, far below the 1 m voxels the sub-map was
+    size (:class:`WireConfig`: 10 cm by default, 1.8 bytes per point). Quantizing to 10 cm
+    moves a point by at most 5 cm per axis, far below the 1 m voxels the sub-map was
     downsampled to and the registration's correspondence distances. A sub-map wider than
-    65,534 resolution steps along an axis (3.3 km at 5 cm, 655 m at 1 cm, where sub-maps
+    65,534 resolution steps along an axis (6.5 km at 10 cm, 655 m at 1 cm, where sub-maps
     have a 50 m radius) does not fit int16:
     :func:`encode_geometry` raises :class:`WireRangeError` and the agent sends that one
     keyframe as a PointCloud2.
@@ -119,23 +119,25 @@ class WireConfig:
         (2 bytes per entry), or "float32" (4 bytes per entry: the format before encodings).
         With the BEV spectrum's 325 entries every 5 m: 67, 131 and 262 bytes per metre.
     geometry_encoding: "int16_zstd" (the default: points quantized to geometry_resolution_m,
-        about 2.2 bytes per point at 5 cm) or "pointcloud2" (float32 x, y, z: 12 bytes per point).
+        about 1.8 bytes per point at 10 cm) or "pointcloud2" (float32 x, y, z: 12 bytes per point).
     geometry_resolution_m: quantization step of the geometry [m]; a point moves by at most
-        half of it per axis. 5 cm (2.5 cm at most, 1.4 cm RMS per axis) is a twentieth of the
-        1 m voxels of the sent sub-maps and a twelfth of the registration's finest
-        correspondence distance (0.6 m), and it thins nothing (the fitness test counts
-        neighbours within that distance: fewer points would change verdicts, a coarser step
-        does not). Each halving of the step saves 3 bits per point: 3.1 bytes at 1 cm, 2.7 at
-        2 cm, 2.2 at 5 cm. On five simulated cities 5 cm left the clusters and closures as
-        they were at 1 cm and the merged ATE within 1 % of float32 (docs/results.md, Wire
-        format).
+        half of it per axis. 10 cm (5 cm at most, 2.9 cm RMS per axis) is about a LiDAR's own
+        range noise (a VLP-16's +-3 cm), a tenth of the 1 m voxels of the sent sub-maps and
+        a twelfth of the registration's finest correspondence distance (0.6 m), and it thins
+        nothing (the fitness test counts neighbours within that distance: fewer points would
+        change verdicts, a coarser step does not). Each halving of the step saves about 3
+        bits per point: 3.1 bytes at 1 cm, 2.7 at 2 cm, 2.2 at 5 cm, 1.8 at 10 cm, 1.4 at
+        20 cm. On five simulated cities every step up to 20 cm left the clusters and closures
+        as they were at 1 cm; the merged ATE moved by -0.1 to +2.4 % against float32 at 10 cm
+        and -2.1 to +1.3 % at 20 cm (docs/results.md, Wire format). 20 cm would put the
+        wire's error at three times the sensor's; 10 cm keeps it at the sensor's.
     zstd_level: zstd compression level (1-22) of the geometry. Level 3 takes 0.5 ms per
         8,000-point sub-map; 19 saves 2 % more for 10 ms.
     """
 
     descriptor_encoding: str = "int8"
     geometry_encoding: str = "int16_zstd"
-    geometry_resolution_m: float = 0.05
+    geometry_resolution_m: float = 0.1
     zstd_level: int = 3
 
     def validate(self) -> None:
@@ -237,7 +239,7 @@ def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray 
 # -- geometry ------------------------------------------------------------------
 
 
-def encode_geometry(points: np.ndarray, resolution_m: float = 0.05, level: int = 3) -> bytes:
+def encode_geometry(points: np.ndarray, resolution_m: float = 0.1, level: int = 3) -> bytes:
     """The GEOMETRY_INT16_ZSTD payload of (N, 3) points in the keyframe (sub-map) frame [m].
 
     The origin is the middle of the points' bounding box, in whole resolution steps, so
