@@ -30,9 +30,9 @@ updates until it asks for none. Every update: its wall time, keyframes held, ano
 Prints a markdown table: overlap precision / recall (ground-truth overlaps of 50 m or more,
 automerge_core.eval.evaluate), wrong merges, clusters expected / found, merged keyframe ATE
 per cluster, update time per 1,000-keyframe bin (p50 / p95 / max), RSS, bytes received per
-robot per km (compact wire format payloads: int8 descriptors, int16_zstd geometry at 1 cm,
-as config/agent.yaml's wire section; the CDR message headers not counted), generation and
-merge wall time. Plots: ``--plots PREFIX`` (default docs/city_scale): PREFIX_updates.png,
+robot per km (compact wire format payloads: int8 descriptors, int16_zstd geometry at
+config/agent.yaml's step, wire.geometry_resolution_m; the CDR message headers not
+counted), generation and merge wall time. Plots: ``--plots PREFIX`` (default docs/city_scale): PREFIX_updates.png,
 PREFIX_memory.png, PREFIX_map.png. WORK/city_scale.json holds everything.
 """
 

@@ -1,7 +1,7 @@
 """Sub-maps a live server asks the robots for, against a one-shot merge, on a replay of the agents' keyframes.
 
     python bench/replay_requests.py --work DIR [--descriptor D] [--order seg_02,seg_00,...] [--stagger-s 45]
-                                    [--wire-resolution-m 0.05]
+                                    [--wire-resolution-m 0.1]
 
 WORK is a folder of bench/eval_sim.py (its cached agent keyframes: keyframes.pkl, or
 keyframes_<model id>.pkl for --descriptor).

@@ -100,7 +100,7 @@ def _variants(kfs: dict) -> None:
         d = np.diff(codes, axis=0, prepend=np.zeros((1, 3), np.int64)).astype(np.int16).astype(np.int32)
         return (d << 1) ^ (d >> 15)
 
-    for r in (0.01, 0.02, 0.05):
+    for r in (0.01, 0.02, 0.05, 0.1):
         sizes: dict[str, list[float]] = {}
         for p in subs:
             q = np.rint(p.astype(np.float64) / r).astype(np.int64)

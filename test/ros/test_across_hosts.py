@@ -108,8 +108,8 @@ def test_tiny_demo_across_network_namespaces_equals_one_host(discovery, tiny_dat
         s_off, _ = read_tum(offline_tiny / "odometry" / name)
         assert len(s_off) > 10, name
     assert max_tum_difference_m(out, offline_tiny, "odometry") <= 0.01
-    # and the merged poses: offline merges what the wire delivered (int8 descriptors, 5 cm
-    # sub-maps), so the live server's map is the offline one, not millimetres beside it
+    # and the merged poses: offline merges what the wire delivered (int8 descriptors, sub-maps
+    # at the default step), so the live server's map is the offline one, not millimetres beside it
     assert max_tum_difference_m(out, offline_tiny, "trajectories") <= 1e-3
     # the data crossed the switch: at least every descriptor's float32 values reached the server host
     n_keyframes = sum(live["keyframes"].values())

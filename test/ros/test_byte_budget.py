@@ -19,9 +19,9 @@ from automerge_msgs.msg import KeyframeGeometry, KeyframeGeometryRequest, Submap
 from automerge_ros import qos  # noqa: E402
 from ros.procs import spawn, stop_process, tail  # noqa: E402
 
-# Sub-maps are about 18 kB in the compact wire format (5 cm): a full bucket of less than one
+# Sub-maps are about 14 kB in the compact wire format (10 cm): a full bucket of less than one
 # lets one go at once (a message goes on a positive balance), and the rest wait for the rate.
-# The ten asked for then take about 15 s to drain, well above the agent's own gaps between
+# The ten asked for then take about 12 s to drain, well above the agent's own gaps between
 # keyframes (up to 6 s on this drive: it catches up in bursts), so a descriptor stuck behind
 # the geometry shows; the leases outlast the drain.
 RATE_BPS, BURST_B, LEASE_S = 12_000, 10_000, 60.0
@@ -64,7 +64,7 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
             return cond()
 
         # halfway through the drive, ask for the sub-maps of the first ten keyframes: about
-        # about 185 kB, many seconds of budget, while the drive goes on making descriptors
+        # about 150 kB, many seconds of budget, while the drive goes on making descriptors
         assert spin_until(lambda: sum(k == "descriptor" for _, k, _, _ in arrivals) >= 10, 120), \
             tail(tmp_path / "agent.log")
         asked_at = time.monotonic()
