@@ -21,9 +21,9 @@ from ros.procs import spawn, stop_process, tail  # noqa: E402
 
 # Sub-maps are about 14 kB in the compact wire format (10 cm): a full bucket of less than one
 # lets one go at once (a message goes on a positive balance), and the rest wait for the rate.
-# The ten asked for then take about 12 s to drain, well above the agent's own gaps between
-# keyframes (up to 6 s on this drive: it catches up in bursts), so a descriptor stuck behind
-# the geometry shows; the leases outlast the drain.
+# The ten asked for then take about 12 s to drain, ten times what a descriptor may wait behind
+# the one sub-map sent before it, so a descriptor stuck behind the geometry shows; the leases
+# outlast the drain.
 RATE_BPS, BURST_B, LEASE_S = 12_000, 10_000, 60.0
 
 
@@ -102,14 +102,16 @@ def test_agent_sends_within_its_budget_descriptors_first_and_loses_nothing(tiny_
         assert total <= BURST_B + RATE_BPS * (t - t0 + 1.0) + biggest, (t - t0, total)
     drain_s = sum(a[2] for a in geometry) / RATE_BPS  # the geometry's bytes at the budget's rate
     assert geometry[-1][0] - asked_at > 0.5 * drain_s, "the geometry was not held back"
-    # descriptors made while the geometry waited did not wait behind it: they kept coming,
-    # each delayed at most by the one sub-map sent before it on a positive balance. Behind
-    # the geometry, none would have come until it had all gone: the whole drain time, which
-    # the assertion above puts at more than half of ``drain_s``; a gap of less than half
-    # of it tells the two apart whatever the machine's load adds to the keyframe spacing
-    # (a loaded CI machine showed a 3.3 s gap: 2 s of spacing, a 1.3 s sub-map ahead).
+    # descriptors made while the geometry waited did not wait behind it: they kept coming
+    # while it drained (behind it, none would have come before the last sub-map), and each
+    # waited in the agent's queue at most for the one sub-map sent before it on a positive
+    # balance (about 1.2 s at this rate), while the last sub-map waited for most of the drain.
+    # The queue's own waits, not the gaps between arrivals: those also hold the agent's lag
+    # behind the sensor, which a loaded machine stretches (CI saw a 9.7 s gap, then the
+    # keyframes of the backlog in a burst).
     during = [a[0] for a in descriptors if asked_at < a[0] < geometry[-1][0]]
     assert len(during) >= 3, "too few descriptors made while the geometry waited (drive too short for the test)"
-    gaps = [b - a for a, b in zip([asked_at, *during], during)]
-    assert max(gaps) < 0.5 * drain_s, (gaps, drain_s)
+    waited_descriptor_s = float(diag["budget_max_wait_descriptor_s"])
+    waited_geometry_s = float(diag["budget_max_wait_geometry_s"])
+    assert waited_geometry_s > 0.5 * drain_s > waited_descriptor_s, (waited_geometry_s, drain_s, waited_descriptor_s)
     assert float(diag["budget_max_wait_s"]) > 1.0 and int(diag["sent_geometry_bytes"]) > 0

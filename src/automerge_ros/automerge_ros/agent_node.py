@@ -451,6 +451,7 @@ class AgentNode(Node):
             counters[f"sent_{kind}_bytes_per_s"] = f"{meter.rate_bps(now):.0f}"
             counters[f"sent_{kind}_bytes"] = meter.total_b
             counters[f"budget_waiting_{kind}"] = self.budget.waiting(kind)
+            counters[f"budget_max_wait_{kind}_s"] = f"{self.budget.max_wait_of(kind):.2f}"
         counters["budget_bytes_per_s"] = f"{self.params.budget.bytes_per_s:.0f}"  # 0: none
         counters["budget_waiting_bytes"] = self.budget.waiting_bytes()
         counters["budget_oldest_wait_s"] = f"{self.budget.oldest_wait_s(now):.1f}"

@@ -47,6 +47,7 @@ def test_descriptors_go_before_geometry_and_waiting_copies_are_not_queued_twice(
         t += 0.1
     assert out == ["d0", "d1", "g0"]
     assert b.max_wait_s >= 0.25  # g0 waited until the bucket refilled past the descriptors
+    assert b.max_wait_of(GEOMETRY) == b.max_wait_s and b.max_wait_of(DESCRIPTOR) < 0.15  # d1: one tick
 
 
 def test_a_stopping_agent_releases_everything() -> None:

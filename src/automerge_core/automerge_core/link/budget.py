@@ -111,7 +111,7 @@ class SendBudget:
         self._queues: dict[str, OrderedDict[Hashable, list]] = {k: OrderedDict() for k in _KINDS}
         self.sent = {k: RateMeter() for k in _KINDS}
         self.counters = {"duplicates_dropped": 0, "geometry_expired": 0}
-        self._max_wait_s = 0.0
+        self._max_wait_s = {k: 0.0 for k in _KINDS}
 
     def offer(self, kind: str, key: Hashable, item: Any, size_b: int, now_s: float) -> bool:
         """Queue ``item`` (``size_b`` bytes on the wire); False when ``key`` already waits."""
@@ -140,7 +140,7 @@ class SendBudget:
                 _, (item, size_b, queued_s, _) = queue.popitem(last=False)
                 self._tokens_b -= size_b
                 self.sent[kind].add(size_b, now_s)
-                self._max_wait_s = max(self._max_wait_s, now_s - queued_s)
+                self._max_wait_s[kind] = max(self._max_wait_s[kind], now_s - queued_s)
                 out.append((kind, item))
         return out
 
@@ -158,7 +158,13 @@ class SendBudget:
     @property
     def max_wait_s(self) -> float:
         """The longest any sent message waited in the queue [s]."""
-        return self._max_wait_s
+        return max(self._max_wait_s.values())
+
+    def max_wait_of(self, kind: str) -> float:
+        """The longest a sent message of ``kind`` waited in the queue [s]: for descriptors,
+        at most one sub-map's deficit at the budget's rate (they go first), whatever the
+        geometry waiting behind them."""
+        return self._max_wait_s[kind]
 
     def _refill(self, now_s: float) -> None:
         dt = max(0.0, now_s - self._t_s)
