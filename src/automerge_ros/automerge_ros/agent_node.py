@@ -36,7 +36,6 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PoseStamped
 from nav_msgs.msg import Odometry, Path
 import rclpy
-from rclpy.callback_groups import MutuallyExclusiveCallbackGroup
 from rclpy.node import Node
 from sensor_msgs.msg import Imu, PointCloud2
 from tf2_msgs.msg import TFMessage  # ROS's, or msgs/tf2_msgs where the install has none
@@ -78,11 +77,21 @@ from automerge_ros.runtime import run_node
 
 
 def _exclusive(callback):
-    """Run a callback under the node's state lock (see the callback groups in AgentNode)."""
+    """Run a callback under the node's state lock, ahead of the scan thread's next scan:
+    the scan thread takes the lock again at once after each scan, and a plain lock would
+    let it keep the lock through a backlog while the server's messages wait (the scan
+    thread lets go while ``_lock_wanted`` counts a waiting callback; see AgentNode)."""
     @functools.wraps(callback)
     def locked(self, *args):
-        with self._lock:
+        with self._lock_wanted_guard:
+            self._lock_wanted += 1
+        self._lock.acquire()
+        with self._lock_wanted_guard:
+            self._lock_wanted -= 1
+        try:
             return callback(self, *args)
+        finally:
+            self._lock.release()
     return locked
 
 
@@ -118,41 +127,49 @@ class AgentNode(Node):
         self.pub_diag = self.create_publisher(DiagnosticArray, "automerge/diagnostics", 10)
         self.pub_tf = self.create_publisher(TFMessage, "/tf", qos.TF)
 
-        # Callback groups for scans, the server's messages and the IMU poll, on three
-        # executor threads. Scans and the server's messages must not share one: rclpy's
-        # executor offers a busy mutually exclusive group's entities in a fixed order, so a
-        # scan backlog (an agent behind its sensor) starved corrections, acks and geometry
-        # requests until the stream ended. The pipeline and outbox are shared by the two
-        # (self._lock; waits are at most one scan); the sync is shared with the IMU poll
-        # (self._sync_lock, held briefly), so IMU samples are taken while a scan registers.
+        # Two threads. The scan thread (``_scan_loop``, a plain thread) takes the scans
+        # from their subscription and registers them, one at a time. The executor's one
+        # thread runs everything else, all of it short: the IMU poll, the server's
+        # messages and the timers. Scans used to be executor callbacks on a
+        # MultiThreadedExecutor, whose Python wait loop (rclpy of Jazzy, before
+        # ros2/rclpy#1547) re-offers a task that waits in its thread pool and returns at
+        # once while any does: while a scan registered, that loop took about as much CPU as
+        # the registration itself. The pipeline and outbox are shared by the two threads
+        # (self._lock; the server's messages wait at most one scan, see _exclusive); the
+        # sync is shared with the IMU poll (self._sync_lock, held briefly), so IMU samples
+        # are taken while a scan registers.
         self._lock = threading.RLock()
+        self._lock_wanted = 0  # executor callbacks waiting for self._lock (the scan thread yields to them)
+        self._lock_wanted_guard = threading.Lock()
         self._sync_lock = threading.Lock()
-        scans, control = MutuallyExclusiveCallbackGroup(), MutuallyExclusiveCallbackGroup()
-        self.create_subscription(PointCloud2, "points", self._on_points,
-                                 qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.points_queue_depth),
-                                 callback_group=scans)
-        # IMU samples are polled, not delivered one callback each: at 200-400 Hz every delivery
-        # woke the executor, whose Python wait loop then took a third of a core per agent.
-        # The subscription lives on a helper node that no executor spins (same context, same
-        # namespace and remappings), and a 20 Hz timer takes what queued (imu_poll_period_s).
-        self._imu_node = rclpy.create_node(f"{self.get_name()}_imu", namespace=self.get_namespace(),
-                                           context=self.context, start_parameter_services=False)
-        self._imu_sub = self._imu_node.create_subscription(
+        # Scans and IMU samples are taken from their queues, not delivered one callback each
+        # (at 200-400 Hz every IMU delivery woke the executor, whose Python wait loop then took
+        # a third of a core per agent). The subscriptions live on a helper node that no
+        # executor spins (same context, same namespace and remappings): the scan thread takes
+        # the next scan when it is ready for one, so a backlog waits in the subscription's
+        # queue as before (a reliable replay throttles its player, a live driver's
+        # best-effort queue keeps the newest points_queue_depth), and a 20 Hz timer takes
+        # the IMU samples that queued (imu_poll_period_s).
+        self._input_node = rclpy.create_node(f"{self.get_name()}_input", namespace=self.get_namespace(),
+                                             context=self.context, start_parameter_services=False)
+        self._points_sub = self._input_node.create_subscription(
+            PointCloud2, "points", lambda _msg: None,
+            qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.points_queue_depth))
+        self._imu_sub = self._input_node.create_subscription(
             Imu, "imu", lambda _msg: None, qos.PLAYBACK if p.sensors_reliable else qos.sensor(p.imu_queue_depth))
-        self.create_timer(p.imu_poll_period_s, self._poll_imu, callback_group=MutuallyExclusiveCallbackGroup())
-        self.create_subscription(AgentCorrection, "automerge/correction", self._on_correction, qos.CORRECTIONS,
-                                 callback_group=control)
+        self.create_timer(p.imu_poll_period_s, self._poll_imu)
+        self.create_subscription(AgentCorrection, "automerge/correction", self._on_correction, qos.CORRECTIONS)
         self.create_subscription(KeyframeGeometryRequest, "/automerge/geometry_requests", self._on_geometry_request,
-                                 qos.GEOMETRY, callback_group=control)
-        self.create_subscription(DescriptorAck, "automerge/acks", self._on_ack, qos.CORRECTIONS, callback_group=control)
-        self.create_subscription(MergeStatus, "/automerge/status", self._on_server_alive, qos.STATUS,
-                                 callback_group=control)
-        self.create_timer(1.0, self._on_timer, callback_group=control)
+                                 qos.GEOMETRY)
+        self.create_subscription(DescriptorAck, "automerge/acks", self._on_ack, qos.CORRECTIONS)
+        self.create_subscription(MergeStatus, "/automerge/status", self._on_server_alive, qos.STATUS)
+        self.create_timer(1.0, self._on_timer)
         if p.budget.enabled:  # what waits for the budget goes out as the bucket refills
-            self.create_timer(0.05, self._release, callback_group=control)
-        # Wakes the scan thread: the IMU thread once a waiting scan may have its samples,
-        # the scan thread itself while scans are ready, the timer for wall-clock rules.
-        self._wake_scans = self.create_guard_condition(self._drain, callback_group=scans)
+            self.create_timer(0.05, self._release)
+        # Wakes the scan thread early (it looks for new scans every _SCAN_POLL_S anyway): the
+        # IMU poll once a waiting scan may have its samples, the timer for wall-clock rules.
+        self._wake_scans = threading.Event()
+        self._stop_scans = threading.Event()
 
         self.corrections: dict[str, tuple[int, str, np.ndarray]] = {}  # segment -> (revision, map frame, T)
         self.rejected: dict[str, int] = {}
@@ -161,6 +178,8 @@ class AgentNode(Node):
         self._last_scan_wall: float | None = None
         self._lag_s = 0.0
         self._flushed = True
+        self._scan_thread = threading.Thread(target=self._scan_loop, name="scans", daemon=True)
+        self._scan_thread.start()
         self.get_logger().info(
             f"agent {self.agent_id!r}: descriptor {self.config.descriptor.model}, "
             f"keyframes every {self.config.keyframe.spacing_m} m, sensors "
@@ -183,6 +202,39 @@ class AgentNode(Node):
         self.rejected[reason] = self.rejected.get(reason, 0) + 1
         self._warn(reason, f"skipped input ({reason}, {self.rejected[reason]} so far): {detail}")
 
+    # -- the scan thread ------------------------------------------------------
+    _SCAN_POLL_S = 0.005  # how often an idle scan thread looks for a new scan [s] (a sweep is 50-200 ms)
+
+    def _scan_loop(self) -> None:
+        """Register the scans the sync releases, one at a time; take the next scan from the
+        subscription only when none is ready (a backlog waits in the subscription, as it did
+        when scans were executor callbacks). Never dies: an unexpected error is logged and the
+        loop goes on (the pipeline restarts its segment on an internal error itself)."""
+        while not self._stop_scans.is_set():
+            try:
+                while self._lock_wanted:  # a callback of the executor's waits for the lock: let it go first
+                    time.sleep(0.0005)
+                if self._drain() or self._take_scan():
+                    continue
+            except Exception as exc:  # noqa: BLE001 - the thread must outlive any one scan
+                self._warn("scan_thread", f"scan thread: {type(exc).__name__}: {exc}")
+            self._wake_scans.wait(self._SCAN_POLL_S)
+            self._wake_scans.clear()
+
+    def _take_scan(self) -> bool:
+        """Take one scan from the subscription's queue into the sync; False when none queued."""
+        sub = self._points_sub
+        with sub.handle:
+            try:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            except Exception as exc:  # a cloud that does not deserialize: skipped, counted
+                self._reject("malformed_cloud", str(exc))
+                return True
+        if taken is None:
+            return False
+        self._on_points(taken[0])
+        return True
+
     def _on_points(self, msg: PointCloud2) -> None:
         try:
             scan = cloud_to_scan(msg)
@@ -193,7 +245,6 @@ class AgentNode(Node):
         with self._sync_lock:
             self.sync.add_scan(scan, now)
         self._last_scan_wall, self._flushed = now, False
-        self._drain()
 
     def _poll_imu(self) -> None:
         samples = []
@@ -210,11 +261,11 @@ class AgentNode(Node):
                 self.sync.add_imu(sample, now)
             waiting = self.sync.waiting_scans
         if waiting:
-            self._wake_scans.trigger()
+            self._wake_scans.set()
 
     def _take_queued_imu(self, limit: int = 20_000) -> list[Imu]:
         """The IMU messages queued since the last poll (rclpy's own take, as its executor
-        does it; only this timer's exclusive callback group takes from the subscription)."""
+        does it; only this timer takes from the subscription)."""
         out: list[Imu] = []
         sub = self._imu_sub
         with sub.handle:
@@ -229,18 +280,18 @@ class AgentNode(Node):
                 out.append(taken[0])
         return out
 
-    def _drain(self, force: bool = False) -> None:
-        """Process the next scan the sync releases (with the IMU samples before it), and
-        wake the scan thread for the one after: one scan per callback leaves the lock free
-        in between for the server's messages. Forced (the stream went idle, a stop):
-        everything waiting."""
-        now = time.monotonic()
-        with self._sync_lock:
-            items = self.sync.flush() if force else self.sync.pop(now, max_scans=1)
-            self._lag_s = self.sync.lag_s(now)
-            more = bool(self.sync.waiting_scans)
-            events = self.sync.take_events()
+    def _drain(self, force: bool = False) -> bool:
+        """Process the next scan the sync releases (with the IMU samples before it); True
+        when it processed one. One scan per call leaves the lock free in between for the
+        server's messages. The pop and the processing hold the node's lock together, so
+        the timer's forced flush and the scan thread never process scans out of order.
+        Forced (the stream went idle, a stop): everything waiting."""
         with self._lock:
+            now = time.monotonic()
+            with self._sync_lock:
+                items = self.sync.flush() if force else self.sync.pop(now, max_scans=1)
+                self._lag_s = self.sync.lag_s(now)
+                events = self.sync.take_events()
             for event in events:
                 self._report(event)
             for item in items:
@@ -248,8 +299,7 @@ class AgentNode(Node):
                     self._process_scan(item)
                 else:
                     self.pipeline.add_imu(item)
-        if items and more and not force:
-            self._wake_scans.trigger()
+        return any(isinstance(item, Scan) for item in items)
 
     def _report(self, event) -> None:
         """A sync event, reported at once (warning and diagnostics), not only counted."""
@@ -425,7 +475,7 @@ class AgentNode(Node):
                 f"skipped {skipped or 'none'}, {len(self.pipeline.segments)} segment(s), "
                 f"{self.outbox.sent()} keyframes sent, {self.sync.stats['scans_without_imu']} scans without IMU")
         elif self.sync.waiting_scans:
-            self._wake_scans.trigger()  # wall-clock rules (a silent IMU) are judged in the scan thread
+            self._wake_scans.set()  # wall-clock rules (a silent IMU) are judged in the scan thread
         for kf in self.outbox.due(now):
             self._publish_descriptor(kf)
         self._publish_diagnostics()
@@ -470,9 +520,14 @@ class AgentNode(Node):
         diag.status = [status]
         self.pub_diag.publish(diag)
 
-    @_exclusive
     def close(self) -> None:
         """Clean stop (SIGINT/SIGTERM): send the keyframes whose sub-maps were still open."""
+        self._stop_scans.set()
+        self._scan_thread.join(timeout=10.0)  # it finishes the scan it holds
+        with self._lock:
+            self._close_locked()
+
+    def _close_locked(self) -> None:
         try:
             self._drain(force=True)
             pending = self.pipeline.flush()
@@ -489,12 +544,15 @@ class AgentNode(Node):
             self.get_logger().error(f"could not send the unfinished keyframes: {exc}")
 
     def destroy_node(self) -> None:
-        self._imu_node.destroy_node()
+        self._stop_scans.set()
+        if self._scan_thread.is_alive() and self._scan_thread is not threading.current_thread():
+            self._scan_thread.join(timeout=10.0)
+        self._input_node.destroy_node()
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(AgentNode, args, threads=3)
+    return run_node(AgentNode, args)  # one executor thread; scans have their own (AgentNode._scan_loop)
 
 
 if __name__ == "__main__":

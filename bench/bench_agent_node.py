@@ -1,0 +1,125 @@
+"""What the agent node costs beside its pipeline: one bag replayed at real time through the real
+`automerge_agent` and `automerge_player` processes (DDS, as the demo runs them), against the
+same bag through the pipeline alone in this process.
+
+    python bench/bench_agent_node.py                    # generates the tiny preset in a temp dir
+    python bench/bench_agent_node.py --bag DIR/seg_00   # an existing VLP-16 bag (e.g. the demo's)
+
+Prints the agent process's CPU seconds from the player's start until the agent reports the
+stream flushed (its start-up before the player is left out), the cores that makes at the
+sensor's rate, how long after the drive's end the agent was done (its lag), and the ratio
+to the pipeline's own CPU seconds on the same bag, the floor for the node (everything above
+it is ROS: decoding the clouds, the executor, publishing). Run it on an otherwise idle
+machine: the agent's CPU does not depend on the load, its lag does. The two runs use
+config/agent.yaml with the demo's one KISS-ICP thread (--threads to change it).
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import re
+import subprocess
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cpu_s(pid: int) -> float:
+    """User + system CPU seconds of a live process, all threads (/proc/<pid>/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
+    env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100))
+    env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_large_data.xml"))
+    agent_log, player_log = log_dir / "agent.log", log_dir / "player.log"
+    with open(agent_log, "w") as log:
+        agent = subprocess.Popen(
+            ["automerge_agent", "--ros-args", "-r", "__ns:=/bench", "--params-file", str(ROOT / "config" / "agent.yaml"),
+             "-p", "sensors_reliable:=true", "-p", "idle_flush_s:=2.0", "-p", f"odometry.max_num_threads:={threads}"],
+            stdout=log, stderr=subprocess.STDOUT, env=env)
+    try:
+        deadline = time.monotonic() + 60.0
+        while "descriptor" not in agent_log.read_text() and time.monotonic() < deadline:  # its start-up line
+            if agent.poll() is not None:
+                raise SystemExit(f"the agent exited: {agent_log.read_text()[-2000:]}")
+            time.sleep(0.2)
+        cpu0, t0 = _cpu_s(agent.pid), time.monotonic()
+        with open(player_log, "w") as log:
+            subprocess.run(["automerge_player", "--ros-args", "-r", "__ns:=/bench", "-p", f"bag:={bag}",
+                            "-p", "rate:=1.0", "-p", "topics:=[/points, /imu]"],
+                           stdout=log, stderr=subprocess.STDOUT, env=env, timeout=timeout_s, check=True)
+        t_player = time.monotonic()
+        flushed = None
+        while flushed is None and time.monotonic() < t_player + timeout_s:
+            flushed = re.search(r"stream idle: flushed; (\d+) scans received, (\d+) used.*?(\d+) keyframes sent",
+                                agent_log.read_text())
+            time.sleep(0.1)
+        if flushed is None:
+            raise SystemExit(f"the agent did not flush its stream: {agent_log.read_text()[-2000:]}")
+        # the flush comes idle_flush_s after the last input: the agent was done by then at the latest
+        t_done = time.monotonic() - 2.0
+        return {"cpu_s": _cpu_s(agent.pid) - cpu0, "player_s": t_player - t0, "done_after_player_s": t_done - t_player,
+                "scans": int(flushed.group(1)), "used": int(flushed.group(2)), "keyframes": int(flushed.group(3))}
+    finally:
+        agent.send_signal(2)
+        try:
+            agent.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            agent.kill()
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--bag", type=Path, help="rosbag2 directory of one VLP-16 segment (default: generate tiny)")
+    ap.add_argument("--threads", type=int, default=1, help="KISS-ICP threads (default 1, as the demo's agents)")
+    ap.add_argument("--timeout-s", type=float, default=600.0)
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+
+    from automerge_core.agent.pipeline import AgentPipeline, run_agent_on_bag
+    from automerge_core.node_config import load_node_parameters
+
+    with tempfile.TemporaryDirectory() as tmp:
+        bag = args.bag
+        if bag is None:
+            from automerge_core.sim.generate import generate_dataset
+
+            generate_dataset(tmp, "tiny", 0, progress=False)
+            bag = Path(tmp) / "seg_00"
+        node = _replay(bag.resolve(), args.threads, Path(tmp), args.timeout_s)
+
+        cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
+        cfg.odometry.max_num_threads = args.threads
+        pipe = AgentPipeline(cfg, bag.name)
+        stamps: list[int] = []
+        add_scan = pipe.add_scan
+
+        def counted(scan):
+            stamps.append(scan.stamp_ns)
+            return add_scan(scan)
+
+        pipe.add_scan = counted  # type: ignore[method-assign]
+        c0 = time.process_time()
+        keyframes = run_agent_on_bag(bag, pipeline=pipe)
+        pipeline_cpu_s = time.process_time() - c0
+    sensor_s = (stamps[-1] - stamps[0]) * 1e-9 + 0.1
+    print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads}")
+    print(f"bag {bag}: {len(stamps)} scans, {sensor_s:.1f} s of data")
+    print(f"agent node (real processes, real-time replay): {node['cpu_s']:.1f} CPU-s = "
+          f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate; done {max(node['done_after_player_s'], 0):.1f} s "
+          f"after its player ({node['player_s']:.1f} s); {node['used']} of {node['scans']} scans used, "
+          f"{node['keyframes']} keyframes")
+    print(f"pipeline alone (this process, bag decoding included): {pipeline_cpu_s:.1f} CPU-s = "
+          f"{pipeline_cpu_s / sensor_s:.2f} cores; {len(keyframes)} keyframes")
+    print(f"node / pipeline: {node['cpu_s'] / pipeline_cpu_s:.2f} (1.0: the node adds nothing to its pipeline)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
