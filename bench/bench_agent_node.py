@@ -40,7 +40,8 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
     agent_log, player_log = log_dir / "agent.log", log_dir / "player.log"
     with open(agent_log, "w") as log:
         agent = subprocess.Popen(
-            ["automerge_agent", "--ros-args", "-r", "__ns:=/bench", "--params-file", str(ROOT / "config" / "agent.yaml"),
+            ["automerge_agent", "--ros-args", "-r", "__ns:=/bench",
+             "--params-file", str(ROOT / "config" / "agent.yaml"),
              "-p", "sensors_reliable:=true", "-p", "idle_flush_s:=2.0", "-p", f"odometry.max_num_threads:={threads}"],
             stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
@@ -112,7 +113,8 @@ def main() -> int:
     print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads}")
     print(f"bag {bag}: {len(stamps)} scans, {sensor_s:.1f} s of data")
     print(f"agent node (real processes, real-time replay): {node['cpu_s']:.1f} CPU-s = "
-          f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate; done {max(node['done_after_player_s'], 0):.1f} s "
+          f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate; "
+          f"done {max(node['done_after_player_s'], 0):.1f} s "
           f"after its player ({node['player_s']:.1f} s); {node['used']} of {node['scans']} scans used, "
           f"{node['keyframes']} keyframes")
     print(f"pipeline alone (this process, bag decoding included): {pipeline_cpu_s:.1f} CPU-s = "
