@@ -56,10 +56,14 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
                             "-p", "rate:=1.0", "-p", "topics:=[/points, /imu]"],
                            stdout=log, stderr=subprocess.STDOUT, env=env, timeout=timeout_s, check=True)
         t_player = time.monotonic()
+        # the flush after the last input (an agent that stalls its reader for idle_flush_s mid-drive flushes
+        # earlier too): the first one logged after the player exited
+        pattern = re.compile(r"stream idle: flushed; (\d+) scans received, (\d+) used.*?(\d+) keyframes sent")
+        before = len(pattern.findall(agent_log.read_text()))
         flushed = None
         while flushed is None and time.monotonic() < t_player + timeout_s:
-            flushed = re.search(r"stream idle: flushed; (\d+) scans received, (\d+) used.*?(\d+) keyframes sent",
-                                agent_log.read_text())
+            found = list(pattern.finditer(agent_log.read_text()))
+            flushed = found[before] if len(found) > before else None
             time.sleep(0.1)
         if flushed is None:
             raise SystemExit(f"the agent did not flush its stream: {agent_log.read_text()[-2000:]}")

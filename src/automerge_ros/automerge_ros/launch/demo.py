@@ -36,8 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=1.0, help="playback rate of the bags (default: real time)")
     parser.add_argument("--stagger-s", type=float, default=45.0,
                         help="delay between the starts of consecutive segments (default: %(default)s s: an agent "
-                             "takes about 0.9 of one core of a 2-core machine at 10 Hz, so two robots drive at once "
-                             "and keep up with their sensors; with less, more drive at once and fall behind)")
+                             "takes about 0.75 of one core of a 2-core machine at 10 Hz, so two robots drive at "
+                             "once and keep up with their sensors beside the server; with less, more drive at once "
+                             "and fall behind)")
     parser.add_argument("--order-seed", type=int, default=None,
                         help="seed of the random start order (default: random)")
     parser.add_argument("--timeout-s", type=float, default=900.0,
