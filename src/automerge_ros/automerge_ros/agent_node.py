@@ -166,8 +166,9 @@ class AgentNode(Node):
         self.create_timer(1.0, self._on_timer)
         if p.budget.enabled:  # what waits for the budget goes out as the bucket refills
             self.create_timer(0.05, self._release)
-        # Wakes the scan thread early (it looks for new scans every _SCAN_POLL_S anyway): the
-        # IMU poll once a waiting scan may have its samples, the timer for wall-clock rules.
+        # Wakes the scan thread early (it looks for new scans every _SCAN_POLL_S anyway,
+        # _IDLE_POLL_S when idle): the IMU poll once a waiting scan may have its samples, the
+        # timer for wall-clock rules.
         self._wake_scans = threading.Event()
         self._stop_scans = threading.Event()
 
@@ -203,7 +204,10 @@ class AgentNode(Node):
         self._warn(reason, f"skipped input ({reason}, {self.rejected[reason]} so far): {detail}")
 
     # -- the scan thread ------------------------------------------------------
-    _SCAN_POLL_S = 0.005  # how often an idle scan thread looks for a new scan [s] (a sweep is 50-200 ms)
+    # How often a waiting scan thread looks for a new scan [s]: often while scans come (a sweep
+    # is 50-200 ms), seldom once none came for a second (a stopped robot, an ended replay: five
+    # finished agents polling every 5 ms took a tenth of a core of the demo's two).
+    _SCAN_POLL_S, _IDLE_POLL_S = 0.005, 0.05
 
     def _scan_loop(self) -> None:
         """Register the scans the sync releases, one at a time; take the next scan from the
@@ -218,7 +222,8 @@ class AgentNode(Node):
                     continue
             except Exception as exc:  # noqa: BLE001 - the thread must outlive any one scan
                 self._warn("scan_thread", f"scan thread: {type(exc).__name__}: {exc}")
-            self._wake_scans.wait(self._SCAN_POLL_S)
+            streaming = self._last_scan_wall is not None and time.monotonic() - self._last_scan_wall < 1.0
+            self._wake_scans.wait(self._SCAN_POLL_S if streaming else self._IDLE_POLL_S)
             self._wake_scans.clear()
 
     def _take_scan(self) -> bool:
