@@ -37,6 +37,25 @@ _POINTCLOUD2_FIXED_BYTES = 184
 _COMPACT_GEOMETRY_FIXED_BYTES = 124
 
 
+def run_timed(bag: Path, cfg: AgentConfig) -> tuple[AgentPipeline, list, float, float, float]:
+    """The agent pipeline over ``bag`` in this process: (pipeline, keyframes, sensor time
+    [s, first to last scan stamp plus one 10 Hz sweep], wall time [s], process CPU time [s,
+    all threads]), bag decoding included."""
+    pipe = AgentPipeline(cfg, bag.name)
+    stamps: list[int] = []
+    add_scan = pipe.add_scan
+
+    def counted(scan):
+        stamps.append(scan.stamp_ns)
+        return add_scan(scan)
+
+    pipe.add_scan = counted  # type: ignore[method-assign]
+    t0, c0 = time.perf_counter(), time.process_time()
+    keyframes = run_agent_on_bag(bag, pipeline=pipe)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return pipe, keyframes, (stamps[-1] - stamps[0]) * 1e-9 + 0.1, wall, cpu
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bag", type=Path, help="rosbag2 directory of one VLP-16 segment (default: generate tiny)")
@@ -62,21 +81,7 @@ def main() -> int:
     cfg = AgentConfig()
     cfg.odometry.max_num_threads = args.threads
     cfg.descriptor.model = args.descriptor
-    pipe = AgentPipeline(cfg, bag.name)
-    stamps: list[int] = []
-    orig = pipe.add_scan
-
-    def add_scan(scan):
-        stamps.append(scan.stamp_ns)
-        return orig(scan)
-
-    pipe.add_scan = add_scan  # type: ignore[method-assign]
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    kfs = run_agent_on_bag(bag, pipeline=pipe)
-    wall = time.perf_counter() - t0
-    cpu = time.process_time() - c0
-    sensor_s = (stamps[-1] - stamps[0]) * 1e-9 + 0.1
+    pipe, kfs, sensor_s, wall, cpu = run_timed(bag, cfg)
     t = pipe.timings_s
     compute = sum(t.values())
     km = max(pipe.distance_m, 1e-9) / 1000.0

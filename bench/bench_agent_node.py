@@ -26,6 +26,7 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+IDLE_FLUSH_S = 2.0  # the agent's idle_flush_s here: its flush line says it is done
 
 
 def _cpu_s(pid: int) -> float:
@@ -42,7 +43,8 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
         agent = subprocess.Popen(
             ["automerge_agent", "--ros-args", "-r", "__ns:=/bench",
              "--params-file", str(ROOT / "config" / "agent.yaml"),
-             "-p", "sensors_reliable:=true", "-p", "idle_flush_s:=2.0", "-p", f"odometry.max_num_threads:={threads}"],
+             "-p", "sensors_reliable:=true", "-p", f"idle_flush_s:={IDLE_FLUSH_S}",
+             "-p", f"odometry.max_num_threads:={threads}"],
             stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
         deadline = time.monotonic() + 60.0
@@ -68,7 +70,7 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
         if flushed is None:
             raise SystemExit(f"the agent did not flush its stream: {agent_log.read_text()[-2000:]}")
         # the flush comes idle_flush_s after the last input: the agent was done by then at the latest
-        t_done = time.monotonic() - 2.0
+        t_done = time.monotonic() - IDLE_FLUSH_S
         return {"cpu_s": _cpu_s(agent.pid) - cpu0, "player_s": t_player - t0, "done_after_player_s": t_done - t_player,
                 "scans": int(flushed.group(1)), "used": int(flushed.group(2)), "keyframes": int(flushed.group(3))}
     finally:
@@ -87,7 +89,8 @@ def main() -> int:
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
-    from automerge_core.agent.pipeline import AgentPipeline, run_agent_on_bag
+    from bench_agent import run_timed  # bench/: the pipeline alone, timed
+
     from automerge_core.node_config import load_node_parameters
 
     with tempfile.TemporaryDirectory() as tmp:
@@ -101,21 +104,9 @@ def main() -> int:
 
         cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
         cfg.odometry.max_num_threads = args.threads
-        pipe = AgentPipeline(cfg, bag.name)
-        stamps: list[int] = []
-        add_scan = pipe.add_scan
-
-        def counted(scan):
-            stamps.append(scan.stamp_ns)
-            return add_scan(scan)
-
-        pipe.add_scan = counted  # type: ignore[method-assign]
-        c0 = time.process_time()
-        keyframes = run_agent_on_bag(bag, pipeline=pipe)
-        pipeline_cpu_s = time.process_time() - c0
-    sensor_s = (stamps[-1] - stamps[0]) * 1e-9 + 0.1
+        pipe, keyframes, sensor_s, _, pipeline_cpu_s = run_timed(bag, cfg)
     print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads}")
-    print(f"bag {bag}: {len(stamps)} scans, {sensor_s:.1f} s of data")
+    print(f"bag {bag}: {pipe.stats['scans']} scans, {sensor_s:.1f} s of data")
     print(f"agent node (real processes, real-time replay): {node['cpu_s']:.1f} CPU-s = "
           f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate; "
           f"done {max(node['done_after_player_s'], 0):.1f} s "
