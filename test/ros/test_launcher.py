@@ -63,3 +63,25 @@ def test_unknown_scenario_keys_are_rejected(tmp_path) -> None:
     f.write_text("name: x\nprocesses:\n  - {name: a, command: x, rolle: task}\n")
     with pytest.raises(ConfigError, match="rolle"):
         load_scenario(f)
+
+
+def test_a_process_runs_at_its_niceness_with_every_thread() -> None:
+    """``nice`` applies from the start, so threads a process creates early get it too (the
+    server's DDS threads are created before its first callback)."""
+    out = io.StringIO()
+    # field 19 of /proc/<pid>/stat is the niceness; `cut` runs as a child of the niced shell
+    script = "echo nice=$(cut -d' ' -f19 /proc/$$/stat) child=$(cut -d' ' -f19 /proc/self/stat)"
+    scenario = Scenario(processes=[_sh("low", script, "task", nice=7), _sh("normal", script, "task")])
+    Launcher(scenario, out=out).run()
+    lines = {line.split("]", 1)[0].strip("[ "): line.split("]", 1)[1].strip() for line in out.getvalue().splitlines()}
+    with open("/proc/self/stat") as f:
+        base = int(f.read().rsplit(")", 1)[1].split()[16])  # this process's niceness
+    assert lines["low"] == f"nice={min(19, base + 7)} child={min(19, base + 7)}"
+    assert lines["normal"] == f"nice={base} child={base}"
+
+
+def test_a_niceness_outside_0_19_is_rejected(tmp_path) -> None:
+    f = tmp_path / "s.yaml"
+    f.write_text("name: x\nprocesses:\n  - {name: a, command: x, nice: -5}\n")
+    with pytest.raises(ConfigError, match="nice"):
+        load_scenario(f)

@@ -39,6 +39,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "takes about 0.75 of one core of a 2-core machine at 10 Hz, so two robots drive at "
                              "once and keep up with their sensors beside the server; with less, more drive at once "
                              "and fall behind)")
+    parser.add_argument("--server-nice", type=int, default=10,
+                        help="niceness of the server process, 0-19 (default: %(default)s). On one machine the "
+                             "agents must keep pace with their sensors (a scan not registered in time delays "
+                             "every keyframe after it), while the server's verification is elastic: what one "
+                             "update's budget leaves waits for the next. At 0, two driving agents, their "
+                             "players and the server wanted more than two cores, and the agents fell 9-26 s "
+                             "behind")
     parser.add_argument("--order-seed", type=int, default=None,
                         help="seed of the random start order (default: random)")
     parser.add_argument("--timeout-s", type=float, default=900.0,
@@ -87,7 +94,7 @@ LOSSY_REMAP = {"/automerge/descriptors": "/lossy/descriptors", "/automerge/geome
 
 def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Path, *, rate: float,
                    stagger_s: float, order_seed: int | None, timeout_s: float,
-                   lossy_link: float = 0.0) -> Scenario:
+                   lossy_link: float = 0.0, server_nice: int = 0) -> Scenario:
     order = list(segments)
     random.Random(order_seed).shuffle(order)
     domain = os.environ.get("ROS_DOMAIN_ID") or str(random.Random().randrange(1, 100))
@@ -95,6 +102,7 @@ def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Pa
         name="server", command="automerge_server", role="service",
         params_file=str(config_dir / "server.yaml"),
         params={"store_path": str(out / "server.db"), "out_dir": str(out), "record_mcap": str(out / "results.mcap")},
+        nice=server_nice,
     )]
     if lossy_link > 0:
         procs.append(ProcessSpec(name="link", command="automerge_fault_relay", role="service",
@@ -131,6 +139,8 @@ def run(args: argparse.Namespace) -> int:
 
     if not 0.0 <= args.lossy_link < 1.0:
         raise ConfigError("--lossy-link is a drop fraction in [0, 1)")
+    if not 0 <= args.server_nice <= 19:
+        raise ConfigError("--server-nice is a niceness in [0, 19]")
     t0 = time.monotonic()
     config_dir = _config_dir(args)
     dataset = ensure_dataset(args.data, args.preset, args.seed)
@@ -142,7 +152,8 @@ def run(args: argparse.Namespace) -> int:
         shutil.rmtree(out)
     out.mkdir(parents=True)
     scenario = build_scenario(dataset, segments, out, config_dir, rate=args.rate, stagger_s=args.stagger_s,
-                              order_seed=args.order_seed, timeout_s=args.timeout_s, lossy_link=args.lossy_link)
+                              order_seed=args.order_seed, timeout_s=args.timeout_s, lossy_link=args.lossy_link,
+                              server_nice=args.server_nice)
     t1 = time.monotonic()
     Launcher(scenario, log_dir=out / "logs").run()
     t_run = time.monotonic() - t1

@@ -60,6 +60,9 @@ class ProcessSpec:
     start_after_s: delay after the scenario start.
     env: extra environment variables.
     ros: false for a plain (non-ROS) command: no --ros-args are added.
+    nice: niceness added to the process (0-19; higher yields the CPU to the others). On one
+        machine the demo runs its server at 10: the agents must keep pace with their sensors,
+        while the server's verification is elastic work that waits for the next update.
     """
 
     name: str
@@ -73,10 +76,13 @@ class ProcessSpec:
     start_after_s: float = 0.0
     env: dict[str, str] = field(default_factory=dict)
     ros: bool = True
+    nice: int = 0
 
     def validate(self) -> None:
         if self.role not in ("task", "service"):
             raise ConfigError(f"process {self.name!r}: role must be 'task' or 'service', not {self.role!r}")
+        if not 0 <= self.nice <= 19:
+            raise ConfigError(f"process {self.name!r}: nice must be in [0, 19], not {self.nice}")
 
     def argv(self, base_dir: Path) -> list[str]:
         argv = [self.command, *self.args]
@@ -171,6 +177,7 @@ class Launcher:
             proc = subprocess.Popen(
                 argv, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                 bufsize=1, start_new_session=True,
+                preexec_fn=(lambda n=spec.nice: os.nice(n)) if spec.nice else None,
             )
         except OSError as exc:
             raise LaunchError(f"cannot start {spec.name!r} ({spec.command}): {exc}") from exc
