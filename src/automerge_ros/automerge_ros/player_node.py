@@ -23,7 +23,7 @@ from rclpy.node import Node
 from rclpy.publisher import Publisher
 
 from automerge_core.errors import AutoMergeError
-from automerge_core.io.rosbag import iter_raw_messages, topic_types
+from automerge_core.io.rosbag import iter_raw_messages, not_a_rosbag2_reason, topic_types
 from automerge_core.node_config import PlayerNodeConfig
 from automerge_ros import qos
 from automerge_ros.params import declare_config, reject_unknown_parameters
@@ -42,8 +42,8 @@ class BagPlayer(Node):
         reject_unknown_parameters(self)
         self.bag = Path(self.params.bag)
         self.topics = list(self.params.topics) or None
-        if not self.bag.is_dir():
-            raise SystemExit(f"automerge_player: bag directory {str(self.bag)!r} not found (-p bag:=DIR)")
+        if reason := not_a_rosbag2_reason(self.bag):
+            raise SystemExit(f"automerge_player: {reason} (-p bag:=DIR)")
         self._pubs: dict[str, Publisher | None] = {}
 
     def _publisher(self, topic: str, msgtype: str) -> Publisher | None:

@@ -128,3 +128,68 @@ def test_topic_selection_errors(tmp_path):
 def test_writer_rejects_unknown_storage(tmp_path):
     with pytest.raises(ConfigError):
         BagWriter(tmp_path / "b", storage="rosbag1")
+
+
+def _write_ros1_bag(path, n_scans=3):
+    """A ROS 1 bag as a Velodyne driver and an IMU record one (Header with seq)."""
+    from rosbags.rosbag1 import Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    ts = get_typestore(Stores.ROS1_NOETIC)
+    t = ts.types
+
+    def header(k, stamp, frame):
+        return t["std_msgs/msg/Header"](seq=k, stamp=t["builtin_interfaces/msg/Time"](sec=stamp // S, nanosec=stamp % S),
+                                        frame_id=frame)
+
+    v3 = t["geometry_msgs/msg/Vector3"]
+    clouds = []
+    with Writer(path) as w:
+        cp = w.add_connection("/velodyne_points", "sensor_msgs/msg/PointCloud2", typestore=ts)
+        ci = w.add_connection("/imu/data", "sensor_msgs/msg/Imu", typestore=ts)
+        for k in range(n_scans):
+            stamp = 10 * S + k * S // 10
+            for j in range(5):
+                ti = stamp + j * S // 50
+                imu = t["sensor_msgs/msg/Imu"](
+                    header=header(5 * k + j, ti, "imu"), orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                    orientation_covariance=np.zeros(9), angular_velocity=v3(x=0.0, y=0.0, z=0.1 * j),
+                    angular_velocity_covariance=np.zeros(9), linear_acceleration=v3(x=0.0, y=0.0, z=9.81),
+                    linear_acceleration_covariance=np.zeros(9))
+                w.write(ci, ti, ts.serialize_ros1(imu, "sensor_msgs/msg/Imu"))
+            pts, _ = _cloud(k)
+            clouds.append(pts)
+            fields = [t["sensor_msgs/msg/PointField"](name=c, offset=4 * i, datatype=7, count=1) for i, c in enumerate("xyz")]
+            cloud = t["sensor_msgs/msg/PointCloud2"](
+                header=header(k, stamp, "velodyne"), height=1, width=len(pts), fields=fields, is_bigendian=False,
+                point_step=12, row_step=12 * len(pts), data=pts.view(np.uint8).ravel(), is_dense=True)
+            w.write(cp, stamp + S // 10, ts.serialize_ros1(cloud, "sensor_msgs/msg/PointCloud2"))
+    return clouds
+
+
+def test_a_ros1_bag_is_refused_with_the_conversion_that_works(tmp_path):
+    """Most public LiDAR datasets are ROS 1 bags: the error gives the command that converts
+    one, and the converted bag reads as the driver recorded it."""
+    import shlex
+    import subprocess
+
+    from automerge_core.io.rosbag import not_a_rosbag2_reason
+
+    bag = tmp_path / "drive.bag"
+    clouds = _write_ros1_bag(bag)
+    with pytest.raises(InputError, match="ROS 1 bag") as err:
+        iter_sensor_data(bag)
+    command = str(err.value).split("first: ", 1)[1]
+    assert command.startswith("rosbags-convert ")
+    subprocess.run(shlex.split(command), check=True, capture_output=True)
+    converted = tmp_path / "drive"
+    assert not_a_rosbag2_reason(converted) == ""
+    items = list(iter_sensor_data(converted))
+    scans = [x for x in items if isinstance(x, Scan)]
+    imus = [x for x in items if isinstance(x, ImuSample)]
+    assert [s.stamp_ns for s in scans] == [10 * S + k * S // 10 for k in range(3)]
+    for scan, pts in zip(scans, clouds):
+        np.testing.assert_array_equal(scan.points, pts.astype(np.float64))
+    assert len(imus) == 15 and imus[3].angular_velocity[2] == pytest.approx(0.3)
+    assert "one file of a rosbag2 directory" in not_a_rosbag2_reason(next(converted.glob("*.db3")))
+    assert "does not exist" in not_a_rosbag2_reason(tmp_path / "missing")

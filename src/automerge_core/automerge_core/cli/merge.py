@@ -40,11 +40,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from automerge_core.io.rosbag import not_a_rosbag2_reason
     from automerge_core.offline.merge import MergeJob, load_merge_config, load_wire_config
 
     for bag in args.bags:
-        if not bag.is_dir():
-            raise ConfigError(f"{bag}: not a rosbag2 directory")
+        if reason := not_a_rosbag2_reason(bag):
+            raise ConfigError(reason)
     names = [b.resolve().name for b in args.bags]
     if len(set(names)) != len(names):
         raise ConfigError("two bags have the same directory name; segment names must be unique")

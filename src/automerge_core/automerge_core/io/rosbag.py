@@ -28,6 +28,7 @@ __all__ = [
     "SensorDataIterator",
     "read_odometry",
     "typestore",
+    "not_a_rosbag2_reason",
 ]
 
 log = logging.getLogger(__name__)
@@ -150,12 +151,29 @@ class BagWriter:
         self._write(topic, ODOMETRY, msg, stamp_ns if log_ns is None else log_ns)
 
 
+def not_a_rosbag2_reason(path: str | Path) -> str:
+    """Why ``path`` is not a rosbag2 directory, in words a user can act on; "" when it is one.
+
+    ROS 1 bags (a ``.bag`` file) are the common case: most public LiDAR datasets ship
+    them. rosbags' converter, installed with this project, turns one into a rosbag2
+    directory."""
+    p = Path(path)
+    if p.is_dir():
+        return "" if (p / "metadata.yaml").is_file() else f"{p} is not a rosbag2 directory (no metadata.yaml)"
+    if p.is_file() and p.suffix == ".bag":
+        return (f"{p} is a ROS 1 bag; convert it to a rosbag2 directory first: "
+                f"rosbags-convert --src {p} --dst {p.with_suffix('')}")
+    if p.is_file() and p.suffix in (".db3", ".mcap"):
+        return f"{p} is one file of a rosbag2 directory; pass the directory {p.parent}"
+    return f"{p} is not a rosbag2 directory" + ("" if p.exists() else " (it does not exist)")
+
+
 def _open(bag_dir: str | Path) -> Any:
     from rosbags.rosbag2 import Reader
 
     p = Path(bag_dir)
-    if not (p / "metadata.yaml").is_file():
-        raise InputError(f"{p} is not a rosbag2 directory (no metadata.yaml)")
+    if reason := not_a_rosbag2_reason(p):
+        raise InputError(reason)
     try:
         reader = Reader(p)
         reader.open()
