@@ -139,8 +139,8 @@ def _write_ros1_bag(path, n_scans=3):
     t = ts.types
 
     def header(k, stamp, frame):
-        return t["std_msgs/msg/Header"](seq=k, stamp=t["builtin_interfaces/msg/Time"](sec=stamp // S, nanosec=stamp % S),
-                                        frame_id=frame)
+        time = t["builtin_interfaces/msg/Time"](sec=stamp // S, nanosec=stamp % S)
+        return t["std_msgs/msg/Header"](seq=k, stamp=time, frame_id=frame)
 
     v3 = t["geometry_msgs/msg/Vector3"]
     clouds = []
@@ -152,14 +152,16 @@ def _write_ros1_bag(path, n_scans=3):
             for j in range(5):
                 ti = stamp + j * S // 50
                 imu = t["sensor_msgs/msg/Imu"](
-                    header=header(5 * k + j, ti, "imu"), orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
+                    header=header(5 * k + j, ti, "imu"),
+                    orientation=t["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0),
                     orientation_covariance=np.zeros(9), angular_velocity=v3(x=0.0, y=0.0, z=0.1 * j),
                     angular_velocity_covariance=np.zeros(9), linear_acceleration=v3(x=0.0, y=0.0, z=9.81),
                     linear_acceleration_covariance=np.zeros(9))
                 w.write(ci, ti, ts.serialize_ros1(imu, "sensor_msgs/msg/Imu"))
             pts, _ = _cloud(k)
             clouds.append(pts)
-            fields = [t["sensor_msgs/msg/PointField"](name=c, offset=4 * i, datatype=7, count=1) for i, c in enumerate("xyz")]
+            field = t["sensor_msgs/msg/PointField"]
+            fields = [field(name=c, offset=4 * i, datatype=7, count=1) for i, c in enumerate("xyz")]
             cloud = t["sensor_msgs/msg/PointCloud2"](
                 header=header(k, stamp, "velodyne"), height=1, width=len(pts), fields=fields, is_bigendian=False,
                 point_step=12, row_step=12 * len(pts), data=pts.view(np.uint8).ravel(), is_dense=True)
