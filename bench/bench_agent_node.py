@@ -4,13 +4,16 @@ same bag through the pipeline alone in this process.
 
     python bench/bench_agent_node.py                    # generates the tiny preset in a temp dir
     python bench/bench_agent_node.py --bag DIR/seg_00   # an existing VLP-16 bag (e.g. the demo's)
+    python bench/bench_agent_node.py --bag DIR/seg_00 --rate 2   # faster than the agent keeps up: a backlog
 
 Prints the agent process's CPU seconds from the player's start until the agent reports the
 stream flushed (its start-up before the player is left out), the cores that makes at the
 sensor's rate, how long after the drive's end the agent was done (its lag), and the ratio
 to the pipeline's own CPU seconds on the same bag, the floor for the node (everything above
-it is ROS: decoding the clouds, the executor, publishing). Run it on an otherwise idle
-machine: the agent's CPU does not depend on the load, its lag does. The two runs use
+it is ROS: decoding the clouds, the executor, publishing), and the player's CPU seconds.
+With ``--rate`` above what the agent keeps up with, the scans queue in DDS while it works:
+what that backlog costs the two processes shows against the real-time run. Run it on an
+otherwise idle machine: the agent's CPU does not depend on the load, its lag does. The two runs use
 config/agent.yaml with the demo's one KISS-ICP thread (--threads to change it).
 """
 
@@ -35,7 +38,7 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
+def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: float = 1.0) -> dict:
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100))
     env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_large_data.xml"))
     agent_log, player_log = log_dir / "agent.log", log_dir / "player.log"
@@ -54,9 +57,18 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
             time.sleep(0.2)
         cpu0, t0 = _cpu_s(agent.pid), time.monotonic()
         with open(player_log, "w") as log:
-            subprocess.run(["automerge_player", "--ros-args", "-r", "__ns:=/bench", "-p", f"bag:={bag}",
-                            "-p", "rate:=1.0", "-p", "topics:=[/points, /imu]"],
-                           stdout=log, stderr=subprocess.STDOUT, env=env, timeout=timeout_s, check=True)
+            player = subprocess.Popen(["automerge_player", "--ros-args", "-r", "__ns:=/bench", "-p", f"bag:={bag}",
+                                       "-p", f"rate:={rate}", "-p", "topics:=[/points, /imu]"],
+                                      stdout=log, stderr=subprocess.STDOUT, env=env)
+            player_cpu_s = 0.0
+            while player.poll() is None and time.monotonic() < t0 + timeout_s:
+                try:
+                    player_cpu_s = _cpu_s(player.pid)  # the last reading before it exits
+                except (FileNotFoundError, ProcessLookupError):
+                    break
+                time.sleep(0.2)
+            if player.wait(timeout=30) != 0:
+                raise SystemExit(f"the player failed: {player_log.read_text()[-2000:]}")
         t_player = time.monotonic()
         # the flush after the last input (an agent that stalls its reader for idle_flush_s mid-drive flushes
         # earlier too): the first one logged after the player exited
@@ -72,6 +84,7 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float) -> dict:
         # the flush comes idle_flush_s after the last input: the agent was done by then at the latest
         t_done = time.monotonic() - IDLE_FLUSH_S
         return {"cpu_s": _cpu_s(agent.pid) - cpu0, "player_s": t_player - t0, "done_after_player_s": t_done - t_player,
+                "player_cpu_s": player_cpu_s,
                 "scans": int(flushed.group(1)), "used": int(flushed.group(2)), "keyframes": int(flushed.group(3))}
     finally:
         agent.send_signal(2)
@@ -85,6 +98,9 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bag", type=Path, help="rosbag2 directory of one VLP-16 segment (default: generate tiny)")
     ap.add_argument("--threads", type=int, default=1, help="KISS-ICP threads (default 1, as the demo's agents)")
+    ap.add_argument("--rate", type=float, default=1.0,
+                    help="the player's rate (default 1: real time; above what the agent keeps up with, a backlog)")
+    ap.add_argument("--no-pipeline", action="store_true", help="skip the pipeline-alone run (the node only)")
     ap.add_argument("--timeout-s", type=float, default=600.0)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
@@ -100,21 +116,22 @@ def main() -> int:
 
             generate_dataset(tmp, "tiny", 0, progress=False)
             bag = Path(tmp) / "seg_00"
-        node = _replay(bag.resolve(), args.threads, Path(tmp), args.timeout_s)
-
-        cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
-        cfg.odometry.max_num_threads = args.threads
-        pipe, keyframes, sensor_s, _, pipeline_cpu_s = run_timed(bag, cfg)
+        node = _replay(bag.resolve(), args.threads, Path(tmp), args.timeout_s, args.rate)
+        if not args.no_pipeline:
+            cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
+            cfg.odometry.max_num_threads = args.threads
+            pipe, keyframes, sensor_s, _, pipeline_cpu_s = run_timed(bag, cfg)
     print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads}")
-    print(f"bag {bag}: {pipe.stats['scans']} scans, {sensor_s:.1f} s of data")
-    print(f"agent node (real processes, real-time replay): {node['cpu_s']:.1f} CPU-s = "
-          f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate; "
+    print(f"agent node (real processes, replay at {args.rate:g} x real time): {node['cpu_s']:.1f} CPU-s; "
           f"done {max(node['done_after_player_s'], 0):.1f} s "
           f"after its player ({node['player_s']:.1f} s); {node['used']} of {node['scans']} scans used, "
-          f"{node['keyframes']} keyframes")
-    print(f"pipeline alone (this process, bag decoding included): {pipeline_cpu_s:.1f} CPU-s = "
-          f"{pipeline_cpu_s / sensor_s:.2f} cores; {len(keyframes)} keyframes")
-    print(f"node / pipeline: {node['cpu_s'] / pipeline_cpu_s:.2f} (1.0: the node adds nothing to its pipeline)")
+          f"{node['keyframes']} keyframes; the player {node['player_cpu_s']:.1f} CPU-s")
+    if not args.no_pipeline:
+        print(f"bag {bag}: {pipe.stats['scans']} scans, {sensor_s:.1f} s of data; the node "
+              f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate")
+        print(f"pipeline alone (this process, bag decoding included): {pipeline_cpu_s:.1f} CPU-s = "
+              f"{pipeline_cpu_s / sensor_s:.2f} cores; {len(keyframes)} keyframes")
+        print(f"node / pipeline: {node['cpu_s'] / pipeline_cpu_s:.2f} (1.0: the node adds nothing to its pipeline)")
     return 0
 
 
