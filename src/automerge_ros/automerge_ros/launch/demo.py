@@ -35,10 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="where simulated datasets are kept and reused (default: %(default)s)")
     parser.add_argument("--rate", type=float, default=1.0, help="playback rate of the bags (default: real time)")
     parser.add_argument("--stagger-s", type=float, default=45.0,
-                        help="delay between the starts of consecutive segments (default: %(default)s s: an agent "
-                             "takes about 0.75 of one core of a 2-core machine at 10 Hz, so two robots drive at "
-                             "once and keep up with their sensors beside the server; with less, more drive at once "
-                             "and fall behind)")
+                        help="delay between the starts of consecutive segments (default: %(default)s s: two "
+                             "robots drive at once; an agent takes 0.75-0.95 of one core of a 2-core machine at "
+                             "10 Hz, so two of them do not always keep up with their sensors there (README, "
+                             "Demo); with less, more drive at once and fall further behind)")
     parser.add_argument("--server-nice", type=int, default=10,
                         help="niceness of the server process, 0-19 (default: %(default)s). On one machine the "
                              "agents must keep pace with their sensors (a scan not registered in time delays "
