@@ -36,16 +36,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rate", type=float, default=1.0, help="playback rate of the bags (default: real time)")
     parser.add_argument("--stagger-s", type=float, default=45.0,
                         help="delay between the starts of consecutive segments (default: %(default)s s: two "
-                             "robots drive at once; an agent takes 0.75-0.95 of one core of a 2-core machine at "
-                             "10 Hz, so two of them do not always keep up with their sensors there (README, "
-                             "Demo); with less, more drive at once and fall further behind)")
+                             "robots drive at once, which two cores do not always keep up with (README, Demo); "
+                             "with less, more drive at once and fall further behind)")
     parser.add_argument("--server-nice", type=int, default=10,
                         help="niceness of the server process, 0-19 (default: %(default)s). On one machine the "
                              "agents must keep pace with their sensors (a scan not registered in time delays "
                              "every keyframe after it), while the server's verification is elastic: what one "
-                             "update's budget leaves waits for the next. At 0, two driving agents, their "
-                             "players and the server wanted more than two cores, and the agents fell 9-26 s "
-                             "behind")
+                             "update's budget leaves waits for the next (README, Demo)")
     parser.add_argument("--order-seed", type=int, default=None,
                         help="seed of the random start order (default: random)")
     parser.add_argument("--timeout-s", type=float, default=900.0,
