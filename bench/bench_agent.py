@@ -37,23 +37,27 @@ _POINTCLOUD2_FIXED_BYTES = 184
 _COMPACT_GEOMETRY_FIXED_BYTES = 124
 
 
-def run_timed(bag: Path, cfg: AgentConfig) -> tuple[AgentPipeline, list, float, float, float]:
+def run_timed(bag: Path, cfg: AgentConfig) -> tuple[AgentPipeline, list, float, float, float, list]:
     """The agent pipeline over ``bag`` in this process: (pipeline, keyframes, sensor time
     [s, first to last scan stamp plus one 10 Hz sweep], wall time [s], process CPU time [s,
-    all threads]), bag decoding included."""
+    all threads], and (stamp [ns], wall time [s]) of each scan's add_scan), bag decoding
+    included."""
     pipe = AgentPipeline(cfg, bag.name)
-    stamps: list[int] = []
+    per_scan: list[tuple[int, float]] = []
     add_scan = pipe.add_scan
 
     def counted(scan):
-        stamps.append(scan.stamp_ns)
-        return add_scan(scan)
+        t = time.perf_counter()
+        out = add_scan(scan)
+        per_scan.append((scan.stamp_ns, time.perf_counter() - t))
+        return out
 
     pipe.add_scan = counted  # type: ignore[method-assign]
     t0, c0 = time.perf_counter(), time.process_time()
     keyframes = run_agent_on_bag(bag, pipeline=pipe)
     wall, cpu = time.perf_counter() - t0, time.process_time() - c0
-    return pipe, keyframes, (stamps[-1] - stamps[0]) * 1e-9 + 0.1, wall, cpu
+    sensor_s = (per_scan[-1][0] - per_scan[0][0]) * 1e-9 + 0.1
+    return pipe, keyframes, sensor_s, wall, cpu, per_scan
 
 
 def main() -> int:
@@ -81,7 +85,7 @@ def main() -> int:
     cfg = AgentConfig()
     cfg.odometry.max_num_threads = args.threads
     cfg.descriptor.model = args.descriptor
-    pipe, kfs, sensor_s, wall, cpu = run_timed(bag, cfg)
+    pipe, kfs, sensor_s, wall, cpu, per_scan = run_timed(bag, cfg)
     t = pipe.timings_s
     compute = sum(t.values())
     km = max(pipe.distance_m, 1e-9) / 1000.0
@@ -102,6 +106,14 @@ def main() -> int:
           "the wall-clock figures depend on the machine's load)")
     for name, v in t.items():
         print(f"  {name:10s} {v:7.2f} s  {1000 * v / max(pipe.stats['scans_used'], 1):7.1f} ms/scan")
+    # What a live agent falls behind by at the bag's hardest place: a sweep is 0.1 s, and a
+    # scan that takes longer delays every scan after it until the slack of the easy ones
+    # has caught up.
+    scan_s = np.array([dt for _, dt in per_scan])
+    slow = sorted(per_scan, key=lambda x: -x[1])[:5]
+    print(f"per scan (wall): p50 {1000 * np.median(scan_s):.0f} ms, p99 {1000 * np.percentile(scan_s, 99):.0f} ms, "
+          f"max {scan_s.max():.2f} s; {(scan_s > 0.1).sum()} scans over one 0.1 s sweep, {(scan_s > 0.5).sum()} "
+          f"over 0.5 s; slowest at stamps " + ", ".join(f"{stamp} ({dt:.2f} s)" for stamp, dt in slow))
     n = max(len(kfs), 1)
     print(f"wire format {wire.descriptor_encoding} + {wire.geometry_encoding} (before: float32 + pointcloud2):")
     print(f"  descriptor messages: {desc_bytes / km / 1000:.1f} kB/km ({desc_bytes / n:.0f} B each; before "

@@ -120,7 +120,7 @@ def main() -> int:
         if not args.no_pipeline:
             cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
             cfg.odometry.max_num_threads = args.threads
-            pipe, keyframes, sensor_s, _, pipeline_cpu_s = run_timed(bag, cfg)
+            pipe, keyframes, sensor_s, _, pipeline_cpu_s, _ = run_timed(bag, cfg)
     print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads}")
     print(f"agent node (real processes, replay at {args.rate:g} x real time): {node['cpu_s']:.1f} CPU-s; "
           f"done {max(node['done_after_player_s'], 0):.1f} s "

@@ -169,3 +169,68 @@ def test_clean_stop_sends_the_unfinished_keyframes(tiny_dataset, ros_domain, rep
         rclpy.try_shutdown()
     indices = sorted(m.keyframe_index for m in descriptors if m.segment_id == seg["name"])
     assert indices == list(range(expected)), (before, indices)
+
+
+def test_a_backlog_is_not_an_idle_stream(tiny_dataset, ros_domain, repo_root, tmp_path) -> None:
+    """A replay sent faster than the agent works (its scans wait in the subscription while one
+    is processed) flushes once, at the end, and every keyframe, sub-map and descriptor equals
+    the offline pipeline's. With idle_flush_s shorter than one scan's processing, the agent
+    once took the time a scan took for silence of the stream: it flushed mid-drive, closing
+    the open sub-maps early (a 5 s scan in a fast turn did that on the demo's seg_02)."""
+    import dataclasses
+
+    from automerge_core.agent.pipeline import run_agent_on_bag
+    from automerge_core.node_config import load_node_parameters
+    from automerge_ros.conversions import keyframe_to_msg
+
+    gt = json.loads((tiny_dataset / "ground_truth.json").read_text())
+    seg = min(gt["segments"], key=lambda s: s["length_m"])
+    params = repo_root / "config" / "agent.yaml"
+    config, node_params = load_node_parameters(params, "automerge_agent")
+    config = dataclasses.replace(config, odometry=dataclasses.replace(config.odometry, max_num_threads=1))
+    encoding = node_params.wire.descriptor_encoding
+    rclpy.init()
+    node = rclpy.create_node("test_agent_backlog")
+    descriptors: dict[int, SubmapDescriptor] = {}
+    flushed = [False]
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        values = {kv.key: kv.value for st in msg.status for kv in st.values}
+        flushed[0] = values.get("stream_flushed") == "1"
+
+    node.create_subscription(SubmapDescriptor, "/automerge/descriptors",
+                             lambda m: descriptors.__setitem__(m.keyframe_index, m), qos.DESCRIPTORS)
+    node.create_subscription(DiagnosticArray, f"/{seg['name']}/automerge/diagnostics", on_diagnostics, 10)
+    agent = player = None
+    try:
+        # idle_flush_s 0.05 s: far below a scan's processing (0.05-0.3 s), so that every
+        # tick of the agent's 1 Hz timer during the backlog would have flushed
+        agent = spawn(["automerge_agent", "--ros-args", "-r", f"__ns:=/{seg['name']}", "--params-file", str(params),
+                       "-p", "idle_flush_s:=0.05", "-p", "sensors_reliable:=true",
+                       "-p", "odometry.max_num_threads:=1"], tmp_path / "agent.log")
+        time.sleep(3.0)
+        player = spawn(["automerge_player", "--ros-args", "-r", f"__ns:=/{seg['name']}",
+                        "-p", f"bag:={tiny_dataset / seg['name']}", "-p", "rate:=0",  # as fast as it can
+                        "-p", "topics:=[/points, /imu]"], tmp_path / "player.log")
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline and not (player.poll() is not None and flushed[0]):
+            rclpy.spin_once(node, timeout_sec=0.05)
+        for _ in range(20):
+            rclpy.spin_once(node, timeout_sec=0.05)
+        assert player.returncode == 0, tail(tmp_path / "player.log")
+    finally:
+        stop_process(player)
+        stop_process(agent)
+        node.destroy_node()
+        rclpy.try_shutdown()
+    log = (tmp_path / "agent.log").read_text()
+    flushes = [line for line in log.splitlines() if "stream idle: flushed" in line]
+    assert len(flushes) == 1 and f"{seg['num_scans']} scans received" in flushes[0], flushes
+
+    offline = run_agent_on_bag(tiny_dataset / seg["name"], config)
+    assert sorted(descriptors) == [kf.index for kf in offline], (sorted(descriptors), len(offline))
+    for kf in offline:
+        m = descriptors[kf.index]
+        expected = msg_to_keyframe(keyframe_to_msg(kf, seg["name"], m.header.frame_id, encoding)).descriptor
+        np.testing.assert_allclose(msg_to_keyframe(m).descriptor, expected, atol=1e-6,
+                                   err_msg=f"keyframe {kf.index} ({encoding})")

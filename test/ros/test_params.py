@@ -27,6 +27,7 @@ class Outer:
     inner: Inner = field(default_factory=Inner)
     model: str = "scancontext"
     limit: int | None = None
+    gains: list[float] = field(default_factory=lambda: [0.5, 1.0])
 
 
 @pytest.fixture
@@ -64,6 +65,20 @@ def test_unknown_parameter_is_an_error(ros) -> None:
 
 def test_wrong_type_is_an_error(ros) -> None:
     node = _node({"inner.spacing_m": "far"})
+    with pytest.raises(ConfigError, match="inner.spacing_m"):  # a number field checks its value itself
+        declare_config(node, Outer)
+    node.destroy_node()
+    node = _node({"model": 3})
     with pytest.raises(InvalidParameterTypeException):  # rclpy rejects the type against the declared default
         declare_config(node, Outer)
+    node.destroy_node()
+
+
+def test_an_integer_is_a_number(ros) -> None:
+    """`-p spacing_m:=5` (or `spacing_m: 5` in a params file) is five metres, not a type error."""
+    node = _node({"inner.spacing_m": 5, "gains": [1, 2]})
+    cfg = declare_config(node, Outer)
+    assert cfg.inner.spacing_m == 5.0 and isinstance(cfg.inner.spacing_m, float)
+    assert cfg.gains == [1.0, 2.0] and all(isinstance(g, float) for g in cfg.gains)
+    assert node.get_parameter("inner.spacing_m").value == 5
     node.destroy_node()

@@ -176,7 +176,8 @@ class AgentNode(Node):
         self.rejected: dict[str, int] = {}
         self.geometry_as_pointcloud2 = 0  # requested sub-maps the compact encoding could not hold
         self._last_warn: dict[str, float] = {}
-        self._last_scan_wall: float | None = None
+        self._last_scan_wall: float | None = None  # when the scan thread last took a scan
+        self._last_processed_wall = 0.0  # when it last finished processing one (under _lock)
         self._lag_s = 0.0
         self._flushed = True
         self._scan_thread = threading.Thread(target=self._scan_loop, name="scans", daemon=True)
@@ -304,7 +305,10 @@ class AgentNode(Node):
                     self._process_scan(item)
                 else:
                     self.pipeline.add_imu(item)
-        return any(isinstance(item, Scan) for item in items)
+            processed = any(isinstance(item, Scan) for item in items)
+            if processed:
+                self._last_processed_wall = time.monotonic()
+        return processed
 
     def _report(self, event) -> None:
         """A sync event, reported at once (warning and diagnostics), not only counted."""
@@ -463,9 +467,15 @@ class AgentNode(Node):
     def _on_timer(self) -> None:
         now = time.monotonic()
         # Idle: neither a scan nor an IMU sample for idle_flush_s (a player held back by a slow
-        # IMU reader sends no scans meanwhile, but the stream has not ended).
+        # IMU reader sends no scans meanwhile, but the stream has not ended), and no scan
+        # processed meanwhile: a scan the odometry takes seconds over (a fast turn's
+        # re-registrations, 5 s on the demo's seg_02) holds the next one in the subscription's
+        # queue, which is a backlog, not an idle stream. (This timer runs under the lock the
+        # scan thread holds while it processes, so it sees the end of a long scan.) Flushing
+        # there closed the open sub-maps mid-drive, and the keyframes differed from offline.
         with self._sync_lock:
-            last_input = max(self._last_scan_wall or 0.0, self.sync.last_imu_arrival_s or 0.0)
+            last_input = max(self._last_scan_wall or 0.0, self.sync.last_imu_arrival_s or 0.0,
+                             self._last_processed_wall)
         idle = self._last_scan_wall is not None and now - last_input > self.params.idle_flush_s
         if idle and not self._flushed:
             self._drain(force=True)

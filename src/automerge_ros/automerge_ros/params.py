@@ -4,6 +4,11 @@ The dataclass stays the single source of truth: the node declares one
 parameter per leaf field with its default, a --params-file or -p overrides
 them, and the values are turned back into the dataclass through
 automerge_core.config.from_dict (which rejects bad types and values).
+
+A number field (a float, or a list of floats) is declared with dynamic typing: rclpy
+would otherwise refuse `-p idle_flush_s:=30` or `spacing_m: 5` in a params file, an
+integer where the default is a double, with a traceback. from_dict still checks the
+value (a string for a number is a ConfigError naming the parameter).
 """
 
 from __future__ import annotations
@@ -30,6 +35,10 @@ def declare_config(node: Node, cls: type[T], defaults: T | None = None) -> T:
             value = node.declare_parameter(name, None, ParameterDescriptor(dynamic_typing=True)).value
             values[name] = value
             continue
+        if _is_number(default):  # 5 and 5.0 both mean five metres
+            value = node.declare_parameter(name, default, ParameterDescriptor(dynamic_typing=True)).value
+            values[name] = list(value) if isinstance(value, (list, tuple)) else value
+            continue
         # An empty list has no ROS type: declare it as a string array (the empty lists are names).
         value = node.declare_parameter(name, default if default != [] else [""]).value
         if value is None and isinstance(default, list):  # `key: []` in a params file has no type
@@ -38,6 +47,13 @@ def declare_config(node: Node, cls: type[T], defaults: T | None = None) -> T:
             value = [v for v in value if v != ""] if default == [] else list(value)
         values[name] = value
     return from_dict(cls, unflatten(values))
+
+
+def _is_number(default: Any) -> bool:
+    """A float default, or a non-empty list of them (an int default stays an integer parameter)."""
+    if isinstance(default, list):
+        return bool(default) and all(isinstance(v, float) for v in default)
+    return isinstance(default, float)
 
 
 def reject_unknown_parameters(node: Node) -> None:
