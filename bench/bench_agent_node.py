@@ -15,6 +15,14 @@ With ``--rate`` above what the agent keeps up with, the scans queue in DDS while
 what that backlog costs the two processes shows against the real-time run. Run it on an
 otherwise idle machine: the agent's CPU does not depend on the load, its lag does. The two runs use
 config/agent.yaml with the demo's one KISS-ICP thread (--threads to change it).
+
+    python bench/bench_agent_node.py --bag DIR/seg_02 --best-effort --no-pipeline   # as from a live driver
+
+``--best-effort`` subscribes as to a live driver (``sensors_reliable: false``): the player
+no longer waits for the agent, and a scan the agent has not taken when the queue
+(``points_queue_depth``) is full is lost, as it would be on a robot; past ``sync.max_lag_s``
+behind, the agent sheds every other scan. It prints the scans lost and shed and the segments
+the drive came out as, against the bag's scans.
 """
 
 from __future__ import annotations
@@ -38,7 +46,8 @@ def _cpu_s(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: float = 1.0) -> dict:
+def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: float = 1.0,
+            reliable: bool = True) -> dict:
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100))
     env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_large_data.xml"))
     agent_log, player_log = log_dir / "agent.log", log_dir / "player.log"
@@ -46,7 +55,7 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: floa
         agent = subprocess.Popen(
             ["automerge_agent", "--ros-args", "-r", "__ns:=/bench",
              "--params-file", str(ROOT / "config" / "agent.yaml"),
-             "-p", "sensors_reliable:=true", "-p", f"idle_flush_s:={IDLE_FLUSH_S}",
+             "-p", f"sensors_reliable:={str(reliable).lower()}", "-p", f"idle_flush_s:={IDLE_FLUSH_S}",
              "-p", f"odometry.max_num_threads:={threads}"],
             stdout=log, stderr=subprocess.STDOUT, env=env)
     try:
@@ -72,7 +81,8 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: floa
         t_player = time.monotonic()
         # the flush after the last input (an agent that stalls its reader for idle_flush_s mid-drive flushes
         # earlier too): the first one logged after the player exited
-        pattern = re.compile(r"stream idle: flushed; (\d+) scans received, (\d+) used.*?(\d+) keyframes sent")
+        pattern = re.compile(r"stream idle: flushed; (\d+) scans received, (\d+) used.*?(\d+) segment\(s\), "
+                             r"(\d+) keyframes sent.*?(\d+) shed")
         before = len(pattern.findall(agent_log.read_text()))
         flushed = None
         while flushed is None and time.monotonic() < t_player + timeout_s:
@@ -85,7 +95,8 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: floa
         t_done = time.monotonic() - IDLE_FLUSH_S
         return {"cpu_s": _cpu_s(agent.pid) - cpu0, "player_s": t_player - t0, "done_after_player_s": t_done - t_player,
                 "player_cpu_s": player_cpu_s,
-                "scans": int(flushed.group(1)), "used": int(flushed.group(2)), "keyframes": int(flushed.group(3))}
+                "scans": int(flushed.group(1)), "used": int(flushed.group(2)), "segments": int(flushed.group(3)),
+                "keyframes": int(flushed.group(4)), "shed": int(flushed.group(5))}
     finally:
         agent.send_signal(2)
         try:
@@ -101,13 +112,17 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=1.0,
                     help="the player's rate (default 1: real time; above what the agent keeps up with, a backlog)")
     ap.add_argument("--no-pipeline", action="store_true", help="skip the pipeline-alone run (the node only)")
+    ap.add_argument("--best-effort", action="store_true",
+                    help="subscribe as to a live driver (sensors_reliable: false): scans can be lost or shed")
     ap.add_argument("--timeout-s", type=float, default=600.0)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
     from bench_agent import run_timed  # bench/: the pipeline alone, timed
 
+    from automerge_core.io.rosbag import iter_sensor_data
     from automerge_core.node_config import load_node_parameters
+    from automerge_core.types import Scan
 
     with tempfile.TemporaryDirectory() as tmp:
         bag = args.bag
@@ -116,7 +131,8 @@ def main() -> int:
 
             generate_dataset(tmp, "tiny", 0, progress=False)
             bag = Path(tmp) / "seg_00"
-        node = _replay(bag.resolve(), args.threads, Path(tmp), args.timeout_s, args.rate)
+        node = _replay(bag.resolve(), args.threads, Path(tmp), args.timeout_s, args.rate, not args.best_effort)
+        bag_scans = sum(1 for _ in iter_sensor_data(bag.resolve()) if isinstance(_, Scan))
         if not args.no_pipeline:
             cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
             cfg.odometry.max_num_threads = args.threads
@@ -125,7 +141,11 @@ def main() -> int:
     print(f"agent node (real processes, replay at {args.rate:g} x real time): {node['cpu_s']:.1f} CPU-s; "
           f"done {max(node['done_after_player_s'], 0):.1f} s "
           f"after its player ({node['player_s']:.1f} s); {node['used']} of {node['scans']} scans used, "
-          f"{node['keyframes']} keyframes; the player {node['player_cpu_s']:.1f} CPU-s")
+          f"{node['keyframes']} keyframes in {node['segments']} segment(s); "
+          f"the player {node['player_cpu_s']:.1f} CPU-s")
+    print(f"sensors {'best effort (a live driver)' if args.best_effort else 'reliable (a replay)'}: "
+          f"{bag_scans} scans in the bag, {node['shed']} shed by the agent (behind its sensor), "
+          f"{bag_scans - node['scans'] - node['shed']} never taken (lost in DDS)")
     if not args.no_pipeline:
         print(f"bag {bag}: {pipe.stats['scans']} scans, {sensor_s:.1f} s of data; the node "
               f"{node['cpu_s'] / sensor_s:.2f} cores at the sensor's rate")

@@ -488,7 +488,8 @@ class AgentNode(Node):
             self.get_logger().info(
                 f"stream idle: flushed; {st.get('scans', 0)} scans received, {st.get('scans_used', 0)} used, "
                 f"skipped {skipped or 'none'}, {len(self.pipeline.segments)} segment(s), "
-                f"{self.outbox.sent()} keyframes sent, {self.sync.stats['scans_without_imu']} scans without IMU")
+                f"{self.outbox.sent()} keyframes sent, {self.sync.stats['scans_without_imu']} scans without IMU, "
+                f"{self.sync.stats['scans_shed']} shed")
         elif self.sync.waiting_scans:
             self._wake_scans.set()  # wall-clock rules (a silent IMU) are judged in the scan thread
         for kf in self.outbox.due(now):
