@@ -20,12 +20,12 @@ report.json counts those).
 
 Also prints: top-1 place recall among the other segments' keyframes (the server's
 cosine comparison, correct within 10 m, queries with another segment's keyframe within
-8 m) with the agents' descriptors as float32 and decoded from float16 and int8; the
+8 m) with the agents' descriptors as float32 and decoded from each compact encoding; the
 merge of each format (clusters, merged keyframe ATE per cluster); geometry encode and
 decode time per keyframe; and the point error of the quantization (max per axis and
 RMS of the 3-D error, m). With --held-out: `automerge eval-place`'s rotation x
 translation grid (the README's place-recognition protocol) on that simulated city, each
-descriptor as float32 and decoded from float16 and int8 (mean Recall@1). Asserts nothing.
+descriptor as float32 and decoded from each compact encoding (mean Recall@1). Asserts nothing.
 """
 
 from __future__ import annotations
@@ -43,7 +43,14 @@ import numpy as np
 from automerge_core.agent.submap import random_subset
 from automerge_core.eval.evaluate import bytes_per_km
 from automerge_core.link.segment_ids import agent_of
-from automerge_core.link.wire import WireConfig, decode_descriptor, decode_geometry, encode_descriptor, encode_geometry
+from automerge_core.link.wire import (
+    DESCRIPTOR_ENCODINGS,
+    WireConfig,
+    decode_descriptor,
+    decode_geometry,
+    encode_descriptor,
+    encode_geometry,
+)
 from automerge_core.server.merge_server import MergeServer, ServerConfig
 from automerge_core.sim import load_ground_truth
 from automerge_ros.conversions import (
@@ -59,6 +66,7 @@ from bench_place_lanes import _load, _travel_frame  # noqa: E402
 from eval_sim import _evaluate  # noqa: E402
 
 KEY_BYTES = 32  # an HMAC-SHA256 tag, as the secure profile sends (0 without it)
+ENCODINGS = tuple(DESCRIPTOR_ENCODINGS)  # float32 first: the others are compared with it
 
 
 def _recall(work: Path, recompute: str = "") -> dict[str, float]:
@@ -74,14 +82,14 @@ def _recall(work: Path, recompute: str = "") -> dict[str, float]:
     other = seg[:, None] != seg[None]
     has = np.where(other, dist, np.inf).min(axis=1) < 8.0
     out, top = {}, {}
-    for enc in ("float32", "float16", "int8"):
+    for enc in ENCODINGS:
         V = np.stack([decode_descriptor(*encode_descriptor(v, enc), len(v)) for v in vectors])
         S = np.where(other, V @ V.T, -np.inf)
         top[enc] = S.argmax(axis=1)
         out[enc] = float((dist[np.arange(len(S)), top[enc]] < 10.0)[has].mean())
     out["queries"], out["dim"] = int(has.sum()), int(len(vectors[0]))
-    out["same_top1_float16"] = float((top["float16"] == top["float32"])[has].mean())
-    out["same_top1_int8"] = float((top["int8"] == top["float32"])[has].mean())
+    for enc in ENCODINGS[1:]:
+        out[f"same_top1_{enc}"] = float((top[enc] == top["float32"])[has].mean())
     return out
 
 
@@ -137,8 +145,8 @@ def _variants(kfs: dict) -> None:
 
 def _held_out(spec: str, cache: Path | None, names: list[str], max_queries: int) -> dict:
     """``automerge eval-place``'s rotation x translation grid on a simulated held-out city (the
-    README's place-recognition protocol), each descriptor as float32 and decoded from float16
-    and int8: mean Recall@1 per descriptor and encoding."""
+    README's place-recognition protocol), each descriptor as float32 and decoded from each
+    compact encoding: mean Recall@1 per descriptor and encoding."""
     from automerge_core.cli.train import simulated_set
     from automerge_core.descriptor.evaluation import Embedder, EvalConfig, evaluate_submaps, make_embedders
 
@@ -154,7 +162,7 @@ def _held_out(spec: str, cache: Path | None, names: list[str], max_queries: int)
     embedders = []
     for base in make_embedders(names):
         shared: dict = {}
-        embedders += [wrapped(base, enc, shared) for enc in ("float32", "float16", "int8")]
+        embedders += [wrapped(base, enc, shared) for enc in ENCODINGS]
     res = evaluate_submaps(simulated_set(spec, cache), embedders, EvalConfig(max_queries=max_queries))
     return {name: round(r["mean_recall_at_1"], 4) for name, r in res["descriptors"].items()} | {
         "queries": res["dataset"]["queries"]}
@@ -252,7 +260,7 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, action="append", default=[])
     ap.add_argument("--descriptor-encoding", default=WireConfig().descriptor_encoding,
-                    help="the compact descriptor encoding (float16 or int8; default: the agent config's)")
+                    help=f"the compact descriptor encoding ({', '.join(ENCODINGS[1:])}; default: the agent config's)")
     ap.add_argument("--resolution-m", type=float, default=WireConfig().geometry_resolution_m)
     ap.add_argument("--zstd-level", type=int, default=WireConfig().zstd_level)
     ap.add_argument("--max-points", type=int, default=0,
@@ -265,7 +273,7 @@ def main() -> int:
                          "wire sub-maps (e.g. fused; the bytes and the merge use the agents' own descriptors)")
     ap.add_argument("--held-out", default="", metavar="PRESET:SEED:LIDAR",
                     help="also the place-recognition protocol of `automerge eval-place` on this simulated city "
-                         "(the README's held-out city: demo:99:hdl64), each descriptor as float32, float16, int8")
+                         "(the README's held-out city: demo:99:hdl64), each descriptor in every encoding")
     ap.add_argument("--held-out-descriptors", default="fused,bev_spectrum")
     ap.add_argument("--held-out-cache", type=Path, default=None, help="cache of the simulated sub-map set")
     ap.add_argument("--max-queries", type=int, default=300, help="held-out queries at most")
@@ -281,9 +289,9 @@ def main() -> int:
         print(f"held-out city {args.held_out} ({held['queries']} queries, mean Recall@1 over the rotation x "
               f"translation grid):")
         for name in names:
-            r = [held[f"{name}@{enc}"] for enc in ("float32", "float16", "int8")]
-            print(f"  {name}: float32 {r[0]:.4f}, float16 {r[1]:.4f} ({r[1] - r[0]:+.4f}), int8 {r[2]:.4f} "
-                  f"({r[2] - r[0]:+.4f})")
+            r = {enc: held[f"{name}@{enc}"] for enc in ENCODINGS}
+            print(f"  {name}: float32 {r['float32']:.4f}, " + ", ".join(
+                f"{enc} {r[enc]:.4f} ({r[enc] - r['float32']:+.4f})" for enc in ENCODINGS[1:]))
         if args.held_out_cache:
             (args.held_out_cache / "wire_recall.json").write_text(json.dumps(held, indent=1) + "\n")
     all_out = {}
@@ -299,9 +307,9 @@ def main() -> int:
         for key in [k for k in out if k.startswith("recall")]:
             rec = out[key]
             which = "agents' descriptors" if key == "recall" else key[7:] + " of the wire sub-maps"
-            print(f"{work}: place recall R@1, {which} (dim {rec['dim']}, {rec['queries']} queries): float32 "
-                  f"{rec['float32']:.4f}, float16 {rec['float16']:.4f}, int8 {rec['int8']:.4f}; same top-1 as "
-                  f"float32: float16 {rec['same_top1_float16']:.4f}, int8 {rec['same_top1_int8']:.4f}")
+            print(f"{work}: place recall R@1, {which} (dim {rec['dim']}, {rec['queries']} queries): " +
+                  ", ".join(f"{enc} {rec[enc]:.4f}" for enc in ENCODINGS) + "; same top-1 as float32: " +
+                  ", ".join(f"{enc} {rec['same_top1_' + enc]:.4f}" for enc in ENCODINGS[1:]))
         q = out["quantization"]
         print(f"  geometry int16_zstd at {wire.geometry_resolution_m} m, zstd {wire.zstd_level} ({q['submaps']} "
               f"sub-maps): {q['bytes_per_point']:.2f} B/point (float32: 12), encode {q['encode_ms']:.2f} ms, "

@@ -31,7 +31,7 @@
     auth:
       keys_file: ""              # secure profile: sign descriptors with this robot's key
     wire:                        # what goes on the wire (automerge_core.link.wire); the server reads every encoding
-      descriptor_encoding: int8      # int8 (1 B per entry + 8), float16 (2 B), float32 (4 B: the old format)
+      descriptor_encoding: int8      # int8 (1 B per entry + 8), int4 (half a byte + 8), float16 (2 B), float32 (4 B: the old format)
       geometry_encoding: int16_zstd  # int16_zstd (about 1.8 B per point at 10 cm) or pointcloud2 (12 B: the old format)
       geometry_resolution_m: 0.1     # quantization step of the geometry [m]: a point moves 5 cm at most per axis
       zstd_level: 3

@@ -70,7 +70,7 @@ def _unit_kf(dim: int = 325, seed: int = 0) -> Keyframe:
                     "bev_spectrum", 0.1)
 
 
-@pytest.mark.parametrize("encoding,tol", [("float32", 0.0), ("float16", 2e-4), ("int8", 2e-3)])
+@pytest.mark.parametrize("encoding,tol", [("float32", 0.0), ("float16", 2e-4), ("int8", 2e-3), ("int4", 3e-2)])
 def test_compact_descriptor_decodes_to_the_same_keyframe(encoding, tol):
     from rclpy.serialization import deserialize_message, serialize_message
 
@@ -83,7 +83,8 @@ def test_compact_descriptor_decodes_to_the_same_keyframe(encoding, tol):
     assert (back.segment_id, back.index, back.stamp_ns, back.model) == (kf.segment_id, kf.index, kf.stamp_ns, kf.model)
     np.testing.assert_allclose(back.T_odom_keyframe, kf.T_odom_keyframe, atol=1e-12)
     assert back.descriptor.dtype == np.float32 and np.max(np.abs(back.descriptor - kf.descriptor)) <= tol
-    assert wire.descriptor_encoding == {"float32": 0, "float16": 1, "int8": 2}[encoding]
+    assert wire.descriptor_encoding == {"float32": 0, "float16": 1, "int8": 2, "int4": 3}[encoding]
+    assert wire.DESCRIPTOR_INT4 == 3  # the .msg constant is the codec's
     assert (len(wire.descriptor) == 325) == (encoding == "float32")  # the old format: float32 descriptor[]
     # the HMAC covers the payload as sent; the float32 message signs as before encodings existed
     fields = descriptor_fields(wire)
@@ -132,7 +133,8 @@ def test_compact_geometry_decodes_to_the_same_points_and_malformed_is_rejected()
 
 
 @pytest.mark.parametrize("descriptor_encoding,geometry_encoding",
-                         [("int8", "int16_zstd"), ("float16", "int16_zstd"), ("float32", "pointcloud2")])
+                         [("int8", "int16_zstd"), ("int4", "int16_zstd"), ("float16", "int16_zstd"),
+                          ("float32", "pointcloud2")])
 def test_offline_merge_feeds_the_server_what_the_wire_delivers(descriptor_encoding, geometry_encoding):
     """automerge_core.link.wire.as_received (what `automerge merge` gives its server) equals,
     bit for bit, what a live server decodes from the messages of an agent with that wire config."""

@@ -65,11 +65,18 @@ geometry_msgs/PoseWithCovariance[<=1] link_t_prev_odom
 #   DESCRIPTOR_INT8 (2): descriptor[] is empty; descriptor_payload holds a little-endian
 #     float32 offset, a float32 scale and dim int8 codes (8 + dim bytes); entry i is
 #     offset + scale * code[i], the codes -127..127 spanning the vector's min..max.
+#   DESCRIPTOR_INT4 (3): descriptor[] is empty; descriptor_payload holds a little-endian
+#     float32 offset, a float32 scale and ceil(dim / 2) bytes of 4-bit codes -7..7 (two's
+#     complement nibbles; entry 2k in the low nibble of byte k, 2k + 1 in the high one; an
+#     odd dim pads with a zero nibble). The codes quantize the square root: with
+#     u = offset + scale * code[i], entry i is u * |u| (the codes span the min..max of
+#     sign(v) * sqrt(|v|)), 8 + ceil(dim / 2) bytes.
 # The server compares the decoded float32 values divided by their norm; a quantized
 # vector must be unit within the quantization's own bound, anything else is rejected.
 uint8 DESCRIPTOR_FLOAT32=0
 uint8 DESCRIPTOR_FLOAT16=1
 uint8 DESCRIPTOR_INT8=2
+uint8 DESCRIPTOR_INT4=3
 uint8 descriptor_encoding
 uint8[] descriptor_payload
 

@@ -131,7 +131,7 @@ def imu_to_sample(msg: Imu) -> ImuSample:
 def keyframe_to_msg(kf: Keyframe, agent_id: str, odom_frame: str,
                     descriptor_encoding: str = "float32") -> SubmapDescriptor:
     """Keyframe -> SubmapDescriptor with its descriptor in ``descriptor_encoding``
-    (automerge_core.link.wire: "float32", the format before encodings, "float16", "int8")."""
+    (automerge_core.link.wire: "float32", the format before encodings, "float16", "int8", "int4")."""
     msg = SubmapDescriptor()
     msg.header.stamp = ns_to_stamp(kf.stamp_ns)
     msg.header.frame_id = odom_frame

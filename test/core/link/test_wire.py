@@ -16,6 +16,7 @@ from automerge_core.link.validate import KeyframeLimits, Rejection, check_keyfra
 from automerge_core.link.wire import (
     DESCRIPTOR_FLOAT16,
     DESCRIPTOR_FLOAT32,
+    DESCRIPTOR_INT4,
     DESCRIPTOR_INT8,
     GEOMETRY_INT16_ZSTD,
     GEOMETRY_POINTCLOUD2,
@@ -44,7 +45,8 @@ def _submap(n: int = 8000, seed: int = 0) -> np.ndarray:
     return pts[np.lexsort(np.floor(pts).T[::-1])]
 
 
-@pytest.mark.parametrize("encoding,size", [("float32", 0), ("float16", 2 * 325), ("int8", 8 + 325)])
+@pytest.mark.parametrize("encoding,size", [("float32", 0), ("float16", 2 * 325), ("int8", 8 + 325),
+                                           ("int4", 8 + 163)])
 def test_descriptor_round_trip(encoding, size):
     for positive in (False, True):  # the BEV spectrum's entries are all >= 0
         v = _unit(positive=positive)
@@ -53,19 +55,40 @@ def test_descriptor_round_trip(encoding, size):
         back = decode_descriptor(code, values, payload, 325)
         assert back.dtype == np.float32 and back.shape == (325,)
         assert abs(float(np.linalg.norm(back)) - 1.0) < 1e-6
-        tol = {"float32": 0.0, "float16": 2e-4, "int8": 2e-3}[encoding]
+        tol = {"float32": 0.0, "float16": 2e-4, "int8": 2e-3, "int4": 3e-2}[encoding]
         assert np.max(np.abs(back - v)) <= tol
-        assert float(back @ v) > 1 - {"float32": 1e-6, "float16": 1e-6, "int8": 1e-4}[encoding]  # the cosine
+        assert float(back @ v) > 1 - {"float32": 1e-6, "float16": 1e-6, "int8": 1e-4, "int4": 1e-2}[encoding]  # cosine
     one_hot = np.zeros(325, np.float32)
     one_hot[0] = 1.0  # the BEV spectrum's empty view: kept exactly
-    for encoding in ("float16", "int8"):
+    for encoding in ("float16", "int8", "int4"):
         assert np.array_equal(decode_descriptor(*encode_descriptor(one_hot, encoding), 325), one_hot)
+
+
+def test_int4_packs_two_square_root_codes_per_byte():
+    """The layout the .msg documents: codes of sign(v) sqrt(|v|) spanning its min..max, the low
+    nibble first, an odd dim padded with a zero nibble."""
+    v = np.array([0.0, 0.25, 0.64], np.float32)
+    v /= np.linalg.norm(v)  # sqrt: 0, 0.603, 0.965; offset 0.4825, scale 0.0689
+    code, _, payload = encode_descriptor(v, "int4")
+    assert code == DESCRIPTOR_INT4 and len(payload) == 8 + 2
+    offset, scale = struct.unpack_from("<ff", payload)
+    u = np.sqrt(v)
+    assert offset == pytest.approx(0.5 * (u[0] + u[2])) and scale == pytest.approx((u[2] - u[0]) / 14)
+    # codes -7, 2, 7: byte 0 = (2 << 4) | (-7 & 0xF), byte 1 = (pad 0 << 4) | 7
+    assert payload[8:] == bytes([0x29, 0x07])
+    w = offset + scale * np.array([-7, 2, 7], np.float32)
+    np.testing.assert_allclose(decode_descriptor(code, [], payload, 3), w * w / np.linalg.norm(w * w), rtol=1e-6)
+    for dim in (1, 2, 7, 256, 325):  # odd and even lengths round trip
+        r = _unit(dim, seed=dim)
+        assert float(decode_descriptor(*encode_descriptor(r, "int4"), dim) @ r) > 0.98
 
 
 def test_malformed_descriptor_payloads_are_rejected_with_their_reason():
     v = _unit()
     _, _, f16 = encode_descriptor(v, "float16")
     _, _, i8 = encode_descriptor(v, "int8")
+    _, _, i4 = encode_descriptor(v, "int4")
+    _, _, i4_odd = encode_descriptor(_unit(7), "int4")
     cases = [
         ("bad_encoding", (7, [], f16, 325)),
         ("bad_payload", (DESCRIPTOR_FLOAT16, [], f16[:-2], 325)),  # one entry short
@@ -82,6 +105,14 @@ def test_malformed_descriptor_payloads_are_rejected_with_their_reason():
         ("bad_payload", (DESCRIPTOR_INT8, [], struct.pack("<ff", 1.5, 0.001) + i8[8:], 325)),
         ("not_unit_descriptor", (DESCRIPTOR_INT8, [], struct.pack("<ff", 0.0, 0.0078) + bytes([100]) * 325, 325)),
         ("oversized_descriptor", (DESCRIPTOR_FLOAT16, [], b"", 2**20)),
+        ("bad_payload", (DESCRIPTOR_INT4, [], i4[:-1], 325)),  # one byte short
+        ("bad_payload", (DESCRIPTOR_INT4, [], i4, 327)),  # dim disagrees (164 bytes of codes)
+        ("bad_payload", (DESCRIPTOR_INT4, [], struct.pack("<ff", 0.0, 0.2) + i4[8:], 325)),  # scale > 1/7
+        ("bad_payload", (DESCRIPTOR_INT4, [], struct.pack("<ff", float("nan"), 0.1) + i4[8:], 325)),
+        ("bad_payload", (DESCRIPTOR_INT4, [], i4[:8] + bytes([0x88]) + i4[9:], 325)),  # code -8
+        ("bad_payload", (DESCRIPTOR_INT4, [], i4_odd[:-1] + bytes([i4_odd[-1] | 0x30]), 7)),  # pad nibble
+        ("not_unit_descriptor",  # every code +7: u = 0.99, far from a unit vector's entries
+         (DESCRIPTOR_INT4, [], struct.pack("<ff", 0.5, 0.07) + bytes([0x77]) * 162 + bytes([0x07]), 325)),
     ]
     for reason, args in cases:
         with pytest.raises(Rejection) as exc:

@@ -59,8 +59,9 @@ Decoding the compact wire format (automerge_core.link.wire) raises the same
 ==================== ===============================================================
 bad_encoding         a descriptor or geometry encoding this server does not know
 bad_payload          a descriptor payload of the wrong length for its encoding and dim,
-                     values in both descriptor[] and the payload, an int8 offset or scale
-                     no unit vector has (|offset| > 1, scale not in (0, 1/127]); a
+                     values in both descriptor[] and the payload, an int8 or int4 offset
+                     or scale no unit vector has (|offset| > 1, scale not in (0, 1/127]
+                     or (0, 1/7]), an int4 code -8 or a non-zero pad nibble; a
                      geometry message with both points and a payload
 bad_geometry_payload a geometry payload with a short header, a resolution outside
                      [0.1 mm, 1 m], or a zstd frame that is corrupt, does not announce

@@ -15,6 +15,17 @@ Descriptors (``SubmapDescriptor.descriptor_encoding``; the payload in ``descript
     ``DESCRIPTOR_INT8`` (2)     ``<f offset``, ``<f scale``, then ``dim`` int8 codes; entry
                                 ``i`` is ``offset + scale * code[i]`` (codes -127..127 span
                                 the vector's own min..max). 1 byte per entry plus 8.
+    ``DESCRIPTOR_INT4`` (3)     ``<f offset``, ``<f scale``, then ``ceil(dim / 2)`` bytes of
+                                4-bit codes -7..7 (two's complement nibbles: entry ``2k`` in
+                                the low nibble of byte ``k``, ``2k + 1`` in the high one; an
+                                odd ``dim`` pads with a zero nibble). The codes quantize the
+                                square root: with ``u = offset + scale * code[i]``, entry
+                                ``i`` is ``u * |u|`` (the codes span the min..max of
+                                ``sign(v) * sqrt(|v|)``). Half a byte per entry plus 8. The
+                                companding gives the many small entries of a spectrum finer
+                                steps than its few large ones: on five simulated cities top-1
+                                place recall moved by 0.000 to +0.007 against float32, where
+                                linear 4-bit codes lost up to 0.006 (docs/results.md).
 
     The decoded values are float32, as the server compares them (cosine). A quantized vector
     is no longer exactly unit: its norm must be 1 within ``unit_tolerance`` plus the
@@ -73,6 +84,7 @@ __all__ = [
     "DESCRIPTOR_FLOAT32",
     "DESCRIPTOR_FLOAT16",
     "DESCRIPTOR_INT8",
+    "DESCRIPTOR_INT4",
     "DESCRIPTOR_ENCODINGS",
     "GEOMETRY_POINTCLOUD2",
     "GEOMETRY_INT16_ZSTD",
@@ -91,7 +103,9 @@ __all__ = [
 DESCRIPTOR_FLOAT32 = 0
 DESCRIPTOR_FLOAT16 = 1
 DESCRIPTOR_INT8 = 2
-DESCRIPTOR_ENCODINGS = {"float32": DESCRIPTOR_FLOAT32, "float16": DESCRIPTOR_FLOAT16, "int8": DESCRIPTOR_INT8}
+DESCRIPTOR_INT4 = 3
+DESCRIPTOR_ENCODINGS = {"float32": DESCRIPTOR_FLOAT32, "float16": DESCRIPTOR_FLOAT16, "int8": DESCRIPTOR_INT8,
+                        "int4": DESCRIPTOR_INT4}
 
 GEOMETRY_POINTCLOUD2 = 0
 GEOMETRY_INT16_ZSTD = 1
@@ -101,6 +115,7 @@ _GEOMETRY_HEADER = struct.Struct("<If3i")  # count, resolution_m, origin (3 x in
 _INT8_HEADER = struct.Struct("<ff")  # offset, scale
 _INT16_MAX = 32767
 _MAX_INT8_SCALE = (1.0 + 1e-6) / 127.0
+_MAX_INT4_SCALE = (1.0 + 1e-6) / 7.0  # sqrt(|v|) of a unit vector spans at most [-1, 1]: 14 steps
 _LIMITS = KeyframeLimits()  # the server's defaults
 # A resolution the decoder accepts [m]: finer than 0.1 mm or coarser than 1 m is no sub-map of ours.
 _MIN_RESOLUTION_M, _MAX_RESOLUTION_M = 1e-4, 1.0
@@ -115,9 +130,10 @@ class WireConfig:
     """What an agent puts on the wire (the server decodes every encoding, old and new).
 
     descriptor_encoding: "int8" (the default: 1 byte per entry and 8 for offset and scale;
-        top-1 place recall unchanged on the held-out demo city, docs/results.md), "float16"
-        (2 bytes per entry), or "float32" (4 bytes per entry: the format before encodings).
-        With the BEV spectrum's 325 entries every 5 m: 67, 131 and 262 bytes per metre.
+        top-1 place recall unchanged on the held-out demo city, docs/results.md), "int4"
+        (half a byte per entry, square-root companded), "float16" (2 bytes per entry), or
+        "float32" (4 bytes per entry: the format before encodings). With the BEV spectrum's
+        325 entries every 5 m: 67, 34, 131 and 262 bytes per metre.
     geometry_encoding: "int16_zstd" (the default: points quantized to geometry_resolution_m,
         about 1.8 bytes per point at 10 cm) or "pointcloud2" (float32 x, y, z: 12 bytes per point).
     geometry_resolution_m: quantization step of the geometry [m]; a point moves by at most
@@ -177,8 +193,18 @@ def encode_descriptor(descriptor: np.ndarray, encoding: str = "int8") -> tuple[i
     lo, hi = (float(v.min()), float(v.max())) if v.size else (0.0, 0.0)
     offset = np.float32(0.5 * (lo + hi))
     scale = np.float32((hi - lo) / 254.0) if hi > lo else np.float32(1.0)
-    codes = np.clip(np.rint((v - offset) / scale), -127, 127).astype(np.int8)
-    return code, empty, _INT8_HEADER.pack(float(offset), float(scale)) + codes.tobytes()
+    if code == DESCRIPTOR_INT8:
+        codes = np.clip(np.rint((v - offset) / scale), -127, 127).astype(np.int8)
+        return code, empty, _INT8_HEADER.pack(float(offset), float(scale)) + codes.tobytes()
+    u = np.sign(v) * np.sqrt(np.abs(v))  # int4: the codes quantize the square root
+    lo, hi = (float(u.min()), float(u.max())) if u.size else (0.0, 0.0)
+    offset = np.float32(0.5 * (lo + hi))
+    scale = np.float32((hi - lo) / 14.0) if hi > lo else np.float32(1.0 / 7.0)
+    nibbles = (np.clip(np.rint((u - offset) / scale), -7, 7).astype(np.int8) & 0xF).astype(np.uint8)
+    if nibbles.size % 2:
+        nibbles = np.append(nibbles, np.uint8(0))
+    packed = nibbles[0::2] | (nibbles[1::2] << 4)
+    return code, empty, _INT8_HEADER.pack(float(offset), float(scale)) + packed.astype(np.uint8).tobytes()
 
 
 def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray | memoryview, dim: int,
@@ -213,6 +239,28 @@ def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray 
             raise Rejection("bad_payload", f"{len(data)} payload bytes for {dim} float16 entries ({2 * dim} expected)")
         v = np.frombuffer(data, dtype="<f2").astype(np.float32)
         bound = 2.0**-11  # rounding moves each entry by at most 2**-11 of itself: the norm by as much
+    elif enc == DESCRIPTOR_INT4:
+        if len(data) != _INT8_HEADER.size + (dim + 1) // 2:
+            raise Rejection("bad_payload", f"{len(data)} payload bytes for {dim} int4 entries "
+                                           f"({_INT8_HEADER.size + (dim + 1) // 2} expected)")
+        offset, scale = _INT8_HEADER.unpack_from(data)
+        if not (math.isfinite(offset) and math.isfinite(scale) and 0.0 < scale <= _MAX_INT4_SCALE
+                and abs(offset) <= 1.0):
+            raise Rejection("bad_payload", f"int4 offset {offset} and scale {scale} (|offset| <= 1 and "
+                                           f"0 < scale <= 1/7 required)")
+        packed = np.frombuffer(data, dtype=np.uint8, offset=_INT8_HEADER.size)
+        nibbles = np.empty(2 * packed.size, np.int8)
+        nibbles[0::2], nibbles[1::2] = packed & 0xF, packed >> 4
+        if dim % 2 and nibbles[-1] != 0:
+            raise Rejection("bad_payload", "the pad nibble of an odd dim is not 0")
+        codes = np.where(nibbles >= 8, nibbles - 16, nibbles)[:dim]
+        if np.any(codes == -8):
+            raise Rejection("bad_payload", "int4 code -8 (the codes are -7..7)")
+        u = (np.float32(offset) + np.float32(scale) * codes.astype(np.float32)).astype(np.float32)
+        v = (u * np.abs(u)).astype(np.float32)
+        # half a step in u moves u * |u| by at most (2 |u| + step / 2) * step / 2 per entry
+        u_max = abs(offset) + 7.0 * scale
+        bound = 0.5 * scale * (2.0 * u_max + 0.5 * scale) * math.sqrt(dim)
     else:
         if len(data) != _INT8_HEADER.size + dim:
             raise Rejection("bad_payload", f"{len(data)} payload bytes for {dim} int8 entries "
