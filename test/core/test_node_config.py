@@ -73,5 +73,7 @@ def test_merge_takes_the_agents_wire_encoding(tmp_path: Path) -> None:
                  "    wire.geometry_resolution_m: 0.02\n")
     assert load_wire_config(f) == WireConfig(descriptor_encoding="float16", geometry_resolution_m=0.02)
     f.write_text("automerge_agent:\n  ros__parameters:\n    wire.descriptor_encoding: int4\n")
+    assert load_wire_config(f) == WireConfig(descriptor_encoding="int4")
+    f.write_text("automerge_agent:\n  ros__parameters:\n    wire.descriptor_encoding: int2\n")  # no such encoding
     with pytest.raises(ConfigError, match="descriptor_encoding"):
         load_wire_config(f)
