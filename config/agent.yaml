@@ -20,7 +20,8 @@
       imu_max_lag_s: 30.0        # IMU stamps this far behind while arriving: another clock [s]
       max_lookahead_s: 0.5       # cap on a scan's sweep duration [s]
       shed_load: true            # best-effort sensors only: skip every other scan while lagging
-      max_lag_s: 1.0             # lag behind the sensor [s] beyond which scans are shed
+      max_lag_s: 1.0             # lag behind the sensor [s] beyond which scans are shed (not while the odometry recovers)
+      max_waiting_scans: 100     # backlog bound [scans]: past it the most closely spaced waiting scan is shed
     outbox:                      # re-sending of unacknowledged keyframes (automerge_core.link.outbox)
       resend_after_s: 5.0
       resend_batch: 200

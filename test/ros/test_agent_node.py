@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import time
 
 import numpy as np
@@ -234,3 +235,39 @@ def test_a_backlog_is_not_an_idle_stream(tiny_dataset, ros_domain, repo_root, tm
         expected = msg_to_keyframe(keyframe_to_msg(kf, seg["name"], m.header.frame_id, encoding)).descriptor
         np.testing.assert_allclose(msg_to_keyframe(m).descriptor, expected, atol=1e-6,
                                    err_msg=f"keyframe {kf.index} ({encoding})")
+
+
+def test_a_live_agent_behind_its_sensor_sheds_but_loses_nothing_in_dds(tiny_dataset, ros_domain, repo_root,
+                                                                        tmp_path) -> None:
+    """A live driver's scans (best effort) sent twice as fast as the agent registers them:
+    the agent takes every one into its sync at once and sheds there, evenly, so its small
+    DDS queue never overflows. With the scans taken only when the agent was ready, a queue
+    of 5 dropped its oldest in blocks (the gap lost the odometry in the demo's seg_02)."""
+    gt = json.loads((tiny_dataset / "ground_truth.json").read_text())
+    seg = max(gt["segments"], key=lambda s: s["length_m"])
+    params = repo_root / "config" / "agent.yaml"
+    agent = player = None
+    try:
+        agent = spawn(["automerge_agent", "--ros-args", "-r", f"__ns:=/{seg['name']}", "--params-file", str(params),
+                       "-p", "idle_flush_s:=2.0", "-p", "sensors_reliable:=false", "-p", "points_queue_depth:=5",
+                       "-p", "odometry.max_num_threads:=1"], tmp_path / "agent.log")
+        deadline = time.monotonic() + 60
+        while "descriptor" not in (tmp_path / "agent.log").read_text() and time.monotonic() < deadline:
+            time.sleep(0.2)  # its start-up line: subscribed
+        player = spawn(["automerge_player", "--ros-args", "-r", f"__ns:=/{seg['name']}",
+                        "-p", f"bag:={tiny_dataset / seg['name']}", "-p", "rate:=2.0",
+                        "-p", "topics:=[/points, /imu]"], tmp_path / "player.log")
+        assert player.wait(timeout=300) == 0, tail(tmp_path / "player.log")
+        deadline = time.monotonic() + 120
+        while "stream idle: flushed" not in (tmp_path / "agent.log").read_text() and time.monotonic() < deadline:
+            time.sleep(0.2)
+    finally:
+        stop_process(player)
+        stop_process(agent)
+    log = (tmp_path / "agent.log").read_text()
+    found = re.search(r"stream idle: flushed; (\d+) scans received, \d+ used.*?(\d+) segment\(s\).*?(\d+) shed", log)
+    assert found, tail(tmp_path / "agent.log")
+    received, segments, shed = (int(g) for g in found.groups())
+    assert shed > 0, "the agent kept up: nothing to test"
+    assert received + shed == seg["num_scans"], (received, shed, seg["num_scans"])  # none lost in DDS
+    assert segments == 1

@@ -37,8 +37,10 @@ class AgentNodeConfig:
     sensors_reliable: read scans and IMU reliably (a bag player: a slow agent then
         throttles the player and loses nothing, so its keyframes equal `automerge
         merge`'s); false for live drivers, which publish best effort.
-    points_queue_depth: best-effort scan queue [messages] (a momentarily slow agent
-        catches up instead of losing scans).
+    points_queue_depth: best-effort scan queue [messages] between two takes of the
+        IMU poll, which takes every queued scan into the sync while it sheds
+        (``sync.max_waiting_scans`` bounds the backlog); without shedding, the queue
+        is the backlog and overflows at its oldest.
     imu_queue_depth: best-effort IMU queue [messages] (200 Hz for 5 s).
     imu_poll_period_s: IMU samples are taken from their queue this often [s] (0.005-0.5),
         all at once: one executor wake-up per sample cost a third of a core at 200 Hz.

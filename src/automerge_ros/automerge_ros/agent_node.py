@@ -145,11 +145,14 @@ class AgentNode(Node):
         # Scans and IMU samples are taken from their queues, not delivered one callback each
         # (at 200-400 Hz every IMU delivery woke the executor, whose Python wait loop then took
         # a third of a core per agent). The subscriptions live on a helper node that no
-        # executor spins (same context, same namespace and remappings): the scan thread takes
-        # the next scan when it is ready for one, so a backlog waits in the subscription's
-        # queue as before (a reliable replay throttles its player, a live driver's
-        # best-effort queue keeps the newest points_queue_depth), and a 20 Hz timer takes
-        # the IMU samples that queued (imu_poll_period_s).
+        # executor spins (same context, same namespace and remappings). A 20 Hz timer takes
+        # the IMU samples that queued (imu_poll_period_s). With a reliable replay the scan
+        # thread takes the next scan when it is ready for one, so a backlog waits in the
+        # subscription's queue and throttles the player. With a live driver (best effort,
+        # shedding on) the timer also takes every queued scan into the sync at once: a
+        # best-effort queue that overflows drops its oldest scans in a block, and that gap
+        # lost the odometry in a fast turn, where the sync sheds evenly
+        # (sync.max_waiting_scans) and never while the odometry recovers.
         self._input_node = rclpy.create_node(f"{self.get_name()}_input", namespace=self.get_namespace(),
                                              context=self.context, start_parameter_services=False)
         self._points_sub = self._input_node.create_subscription(
@@ -169,6 +172,8 @@ class AgentNode(Node):
         # Wakes the scan thread early (it looks for new scans every _SCAN_POLL_S anyway,
         # _IDLE_POLL_S when idle): the IMU poll once a waiting scan may have its samples, the
         # timer for wall-clock rules.
+        self._take_lock = threading.Lock()  # one scan taken at a time (the scan thread, the IMU poll)
+        self._take_eagerly = not p.sensors_reliable and self.sync.config.shed_load
         self._wake_scans = threading.Event()
         self._stop_scans = threading.Event()
 
@@ -212,8 +217,9 @@ class AgentNode(Node):
 
     def _scan_loop(self) -> None:
         """Register the scans the sync releases, one at a time; take the next scan from the
-        subscription only when none is ready (a backlog waits in the subscription, as it did
-        when scans were executor callbacks). Never dies: an unexpected error is logged and the
+        subscription only when none is ready (a replay's backlog waits in the subscription,
+        as it did when scans were executor callbacks; a live driver's is taken by the IMU
+        poll too). Never dies: an unexpected error is logged and the
         loop goes on (the pipeline restarts its segment on an internal error itself)."""
         while not self._stop_scans.is_set():
             try:
@@ -230,15 +236,16 @@ class AgentNode(Node):
     def _take_scan(self) -> bool:
         """Take one scan from the subscription's queue into the sync; False when none queued."""
         sub = self._points_sub
-        with sub.handle:
-            try:
-                taken = sub.handle.take_message(sub.msg_type, sub.raw)
-            except Exception as exc:  # a cloud that does not deserialize: skipped, counted
-                self._reject("malformed_cloud", str(exc))
-                return True
-        if taken is None:
-            return False
-        self._on_points(taken[0])
+        with self._take_lock:
+            with sub.handle:
+                try:
+                    taken = sub.handle.take_message(sub.msg_type, sub.raw)
+                except Exception as exc:  # a cloud that does not deserialize: skipped, counted
+                    self._reject("malformed_cloud", str(exc))
+                    return True
+            if taken is None:
+                return False
+            self._on_points(taken[0])
         return True
 
     def _on_points(self, msg: PointCloud2) -> None:
@@ -253,6 +260,10 @@ class AgentNode(Node):
         self._last_scan_wall, self._flushed = now, False
 
     def _poll_imu(self) -> None:
+        if self._take_eagerly:  # a live driver's scans, all into the sync (see __init__)
+            for _ in range(self.params.points_queue_depth):
+                if not self._take_scan():
+                    break
         samples = []
         for m in self._take_queued_imu():
             try:
@@ -295,6 +306,7 @@ class AgentNode(Node):
         with self._lock:
             now = time.monotonic()
             with self._sync_lock:
+                self.sync.hold_shedding = not self.pipeline.odometry_steady  # no lag shedding in a recovery
                 items = self.sync.flush() if force else self.sync.pop(now, max_scans=1)
                 self._lag_s = self.sync.lag_s(now)
                 events = self.sync.take_events()

@@ -7,6 +7,7 @@ import random
 import numpy as np
 import pytest
 
+from automerge_core.errors import ConfigError
 from automerge_core.link.sync import SensorSync, SyncConfig, scan_lookahead_ns
 from automerge_core.types import ImuSample, Scan
 
@@ -237,3 +238,46 @@ def test_a_sensor_that_falls_silent_is_no_lag() -> None:
     assert sync.lag_s(31.5) == pytest.approx(0.58, abs=1e-6)  # 30 s of silence later
     sync.add_scan(_scan(400), 40.02)  # the sensor again (stamp 40 s): a waiting scan's age counts
     assert sync.lag_s(40.52) == pytest.approx(0.5, abs=1e-6)
+
+
+def test_a_backlog_past_its_bound_is_thinned_evenly_keeping_its_ends() -> None:
+    """A live agent takes every scan into the sync, so the sync bounds the backlog: past
+    max_waiting_scans it sheds the scan with the closest neighbours, never the oldest or the
+    newest. A driver's queue that overflowed dropped its oldest scans in a block instead: the
+    gap lost the odometry in a fast turn."""
+    sync = SensorSync(SyncConfig(expect_imu=False, shed_load=True, max_waiting_scans=10))
+    for k in range(40):  # nothing processed while 40 arrive
+        sync.add_scan(_scan(k), k * 0.1)
+    assert sync.waiting_scans == 10 and sync.stats["scans_shed"] == 30
+    assert [e.kind for e in sync.take_events()] == ["shedding"]
+    stamps = [s.stamp_ns for s in sync.flush() if isinstance(s, Scan)]
+    assert stamps[0] == T0 and stamps[-1] == T0 + 39 * SCAN_NS  # the span is kept
+    gaps = np.diff(stamps) / SCAN_NS
+    assert gaps.max() <= 2 * gaps.min() and gaps.max() <= 8, gaps  # spread evenly, no block lost
+
+
+def test_a_replay_and_an_offline_run_are_never_thinned() -> None:
+    replay = SensorSync(SyncConfig(expect_imu=False, shed_load=False, max_waiting_scans=10))
+    offline = SensorSync(SyncConfig(expect_imu=False, shed_load=True, max_waiting_scans=10))
+    for k in range(40):
+        replay.add_scan(_scan(k), k * 0.1)
+        offline.add_scan(_scan(k))
+    assert replay.waiting_scans == offline.waiting_scans == 40
+
+
+def test_no_scan_is_shed_for_lag_while_the_odometry_recovers() -> None:
+    sync = SensorSync(SyncConfig(expect_imu=False, shed_load=True, max_lag_s=1.0))
+    for k in range(60):
+        sync.add_scan(_scan(k), k * 0.1)
+    sync.hold_shedding = True  # the agent: its last registration was not plain ICP
+    held = sync.pop(8.0, max_scans=20)  # 8 s behind
+    assert [s.stamp_ns for s in held] == [T0 + k * SCAN_NS for k in range(20)]
+    sync.hold_shedding = False
+    out = sync.pop(8.0, max_scans=10)
+    assert sync.stats["scans_shed"] == 10 and len(out) == 10  # every other one, now
+    assert np.diff([s.stamp_ns for s in out]).tolist() == [2 * SCAN_NS] * 9
+
+
+def test_the_backlog_bound_is_validated() -> None:
+    with pytest.raises(ConfigError, match="max_waiting_scans"):
+        SyncConfig(max_waiting_scans=2).validate()

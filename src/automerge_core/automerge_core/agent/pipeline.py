@@ -159,7 +159,9 @@ class AgentPipeline:
     Attributes: ``T_odom_sensor`` (latest pose in the current segment's odometry
     frame), ``segment_id``, ``segments`` (all segment ids so far), ``stats``
     (counters), ``timings_s`` (cumulative seconds per stage: odometry, submap,
-    descriptor), ``last_skip_reason`` ("" when the last scan was used).
+    descriptor), ``last_skip_reason`` ("" when the last scan was used),
+    ``odometry_steady`` (the last scan registered plainly: no implausible increment,
+    no re-registration or prediction; a live agent sheds no scan for lag while false).
     """
 
     def __init__(self, config: AgentConfig | None = None, agent_id: str = "agent"):
@@ -177,6 +179,7 @@ class AgentPipeline:
         self.T_odom_sensor = np.eye(4)
         self.distance_m = 0.0
         self.last_skip_reason = ""
+        self.odometry_steady = True
         self._segment_index = -1
         self._taken: set[int] = set()  # segment indices used by this run or held by the server
         self._builder: SubmapBuilder | None = None
@@ -413,6 +416,7 @@ class AgentPipeline:
         res = self.odometry.register(scan)
         t1 = time.perf_counter()
         self.timings_s["odometry"] += t1 - t0
+        self.odometry_steady = res.confidence == "icp" and not res.implausible
         out: list[Keyframe] = []
         if res.implausible:
             self._count(f"odometry_implausible_{res.implausible}")

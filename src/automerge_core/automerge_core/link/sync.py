@@ -38,7 +38,19 @@ other than the LiDAR's). Every scan released without its samples is counted
 Load shedding (``shed_load``, for live drivers whose messages are lost anyway
 when the agent falls behind): while the agent is more than ``max_lag_s`` behind
 its sensor, every other waiting scan is skipped whole (never an IMU sample), so
-the odometry sees consecutive sweeps at a lower rate instead of a gap.
+the odometry sees consecutive sweeps at a lower rate instead of a gap. Two
+refinements, both measured on the demo's seg_02 (a 3.6 rad/s turn where a scan
+takes up to 5 s to register, README Results):
+
+- The backlog is bounded here (``max_waiting_scans``), not by the driver's DDS
+  queue, which drops its oldest scans in a block: the gap that leaves broke the
+  odometry in the turn (a second segment in every run). Past the bound, the
+  waiting scan whose neighbours are closest in time is shed (never the oldest
+  or the newest), so the backlog keeps its span at the most even spacing.
+- While the odometry recovers (``hold_shedding``, set by the agent when the last
+  registration was implausible or not plain ICP), nothing is shed for lag: the
+  scans right after a hard one are the ones that bring the chain back, and
+  skipping every other one there lost it (two runs in three).
 """
 
 from __future__ import annotations
@@ -72,6 +84,9 @@ class SyncConfig:
     shed_load: skip whole scans while the agent lags; the agent node applies it only to
         best-effort (live) sensors: a reliable replay loses nothing and is never shed.
     max_lag_s: lag behind the sensor [s] beyond which scans are shed.
+    max_waiting_scans: most scans waiting to be processed (live only, with
+        ``shed_load``); past it the most closely spaced one is shed (>= 3; 100 is
+        10 s of a 10 Hz LiDAR, a few MB).
     """
 
     expect_imu: bool = True
@@ -81,6 +96,7 @@ class SyncConfig:
     max_lookahead_s: float = 0.5
     shed_load: bool = True
     max_lag_s: float = 1.0
+    max_waiting_scans: int = 100
 
     def validate(self) -> None:
         if not 0.05 <= self.imu_silence_s <= 5.0:
@@ -93,6 +109,8 @@ class SyncConfig:
             raise ConfigError("sync.max_lookahead_s must be in [0, 1] s")
         if self.max_lag_s <= 0:
             raise ConfigError("sync.max_lag_s must be > 0")
+        if self.max_waiting_scans < 3:
+            raise ConfigError("sync.max_waiting_scans must be >= 3 (the oldest and the newest are never shed)")
 
 
 @dataclass(frozen=True)
@@ -155,6 +173,8 @@ class SensorSync:
         self._last_scan_out_s: float | None = None  # when it went out (pop's now_s)
         self._shedding = False
         self._shed_next = False
+        # True while the odometry recovers (set by the caller): no scan is shed for lag
+        self.hold_shedding = False
 
     # ------------------------------------------------------------------ input
     def add_imu(self, sample: ImuSample, now_s: float | None = None) -> None:
@@ -177,6 +197,8 @@ class SensorSync:
             self._latency_floor_s = offset if self._latency_floor_s is None else min(self._latency_floor_s, offset)
         self._newest_scan_ns = stamp if self._newest_scan_ns is None else max(self._newest_scan_ns, stamp)
         self._scans.append(_Queued(scan, stamp + scan_lookahead_ns(scan, self.config.max_lookahead_s), now_s))
+        if self.config.shed_load and now_s is not None and len(self._scans) > self.config.max_waiting_scans:
+            self._thin(now_s)
 
     # ------------------------------------------------------------------ output
     @property
@@ -280,9 +302,21 @@ class SensorSync:
         if horizon_ns is not None:
             self._released_ns = horizon_ns if self._released_ns is None else max(self._released_ns, horizon_ns)
 
+    def _thin(self, now_s: float) -> None:
+        """Shed the waiting scan whose neighbours are closest in time (of equals, the newest;
+        never the oldest or the newest scan): the backlog keeps its span, evenly spaced."""
+        stamps = np.fromiter((q.scan.stamp_ns for q in self._scans), np.int64, len(self._scans))
+        span_from_newest = (stamps[2:] - stamps[:-2])[::-1]
+        del self._scans[len(self._scans) - 2 - int(np.argmin(span_from_newest))]
+        self.stats["scans_shed"] += 1
+        if not self._shedding:
+            self._shedding = True
+            self.events.append(SyncEvent("shedding", int(stamps[-1]), self.stats["scans_shed"],
+                                         lag_s=self.lag_s(now_s)))
+
     def _shed(self, q: _Queued, now_s: float | None) -> bool:
         """True when this scan is skipped to catch up (live drivers only)."""
-        if not self.config.shed_load or now_s is None:
+        if not self.config.shed_load or now_s is None or self.hold_shedding:
             return False
         lag = self.lag_s(now_s)
         if lag > self.config.max_lag_s:
