@@ -22,19 +22,26 @@ config/agent.yaml with the demo's one KISS-ICP thread (--threads to change it).
 no longer waits for the agent, and a scan the agent has not taken when the queue
 (``points_queue_depth``) is full is lost, as it would be on a robot; past ``sync.max_lag_s``
 behind, the agent sheds every other scan. It prints the scans lost and shed and the segments
-the drive came out as, against the bag's scans.
+the drive came out as, against the bag's scans. Where the bag's folder has the simulator's
+ground truth, it prints the keyframes' ATE (per segment, after one rigid alignment) of the
+node's keyframes (recorded by ``automerge_descriptor_echo``) beside the pipeline's on the
+same bag, which loses and sheds nothing: what a live agent behind its sensor costs the map.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import logging
 import os
 import re
+import shutil
 import subprocess
 import tempfile
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 IDLE_FLUSH_S = 2.0  # the agent's idle_flush_s here: its flush line says it is done
@@ -48,9 +55,25 @@ def _cpu_s(pid: int) -> float:
 
 def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: float = 1.0,
             reliable: bool = True) -> dict:
+    """The bag through real agent and player processes; the agent's keyframes are recorded
+    as JSON lines into log_dir/keyframes.jsonl."""
     env = dict(os.environ, ROS_DOMAIN_ID=str(100 + os.getpid() % 100))
     env.setdefault("FASTRTPS_DEFAULT_PROFILES_FILE", str(ROOT / "config" / "fastdds_large_data.xml"))
     agent_log, player_log = log_dir / "agent.log", log_dir / "player.log"
+    with open(log_dir / "keyframes.jsonl", "w") as out:
+        echo = subprocess.Popen(["automerge_descriptor_echo"], stdout=out, stderr=subprocess.DEVNULL, env=env)
+    try:
+        return _replay_with(bag, threads, agent_log, player_log, env, timeout_s, rate, reliable)
+    finally:
+        echo.send_signal(2)
+        try:
+            echo.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            echo.kill()
+
+
+def _replay_with(bag: Path, threads: int, agent_log: Path, player_log: Path, env: dict, timeout_s: float,
+                 rate: float, reliable: bool) -> dict:
     with open(agent_log, "w") as log:
         agent = subprocess.Popen(
             ["automerge_agent", "--ros-args", "-r", "__ns:=/bench",
@@ -105,6 +128,33 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: floa
             agent.kill()
 
 
+def _recorded_keyframes(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """segment id -> (stamps [ns], T_odom_keyframe (n, 4, 4)) of the echoed keyframes, each
+    once (the agent re-sends what no server acknowledged)."""
+    by_key = {}
+    for line in path.read_text().splitlines():
+        if line.startswith("{"):
+            m = json.loads(line)
+            by_key[(m["segment_id"], m["keyframe_index"])] = (m["stamp_ns"], m["T_odom_keyframe"])
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for seg in sorted({k[0] for k in by_key}):
+        rows = [by_key[k] for k in sorted(k for k in by_key if k[0] == seg)]
+        out[seg] = (np.array([r[0] for r in rows], np.int64), np.array([r[1] for r in rows], np.float64))
+    return out
+
+
+def _ate_line(gt, recording: str, keyframes: dict[str, tuple[np.ndarray, np.ndarray]]) -> str:
+    """'seg: ATE m (n keyframes)' per segment, after one rigid alignment with the truth of
+    ``recording`` (the bag's name; the node's segments are named after its namespace)."""
+    from automerge_core.eval.metrics import ate_rmse
+
+    parts = []
+    for seg, (stamps, T) in keyframes.items():
+        ate = ate_rmse(T, gt.poses_at(recording, stamps), align=True) if len(T) >= 3 else float("nan")
+        parts.append(f"{seg} {ate:.2f} m ({len(T)})")
+    return ", ".join(parts)
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bag", type=Path, help="rosbag2 directory of one VLP-16 segment (default: generate tiny)")
@@ -115,6 +165,7 @@ def main() -> int:
     ap.add_argument("--best-effort", action="store_true",
                     help="subscribe as to a live driver (sensors_reliable: false): scans can be lost or shed")
     ap.add_argument("--timeout-s", type=float, default=600.0)
+    ap.add_argument("--keep", type=Path, help="copy the agent's and player's logs and the keyframes (JSON lines) here")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING)
 
@@ -137,6 +188,24 @@ def main() -> int:
             cfg, _ = load_node_parameters(ROOT / "config" / "agent.yaml", "automerge_agent")
             cfg.odometry.max_num_threads = args.threads
             pipe, keyframes, sensor_s, _, pipeline_cpu_s, _ = run_timed(bag, cfg)
+        if args.keep:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            for name in ("agent.log", "player.log", "keyframes.jsonl"):
+                shutil.copy(Path(tmp) / name, args.keep / name)
+        ate_lines = []  # read while the bag's folder (a temporary one without --bag) exists
+        if (bag.resolve().parent / "ground_truth.json").is_file():
+            from automerge_core.sim.ground_truth import load_ground_truth
+
+            gt = load_ground_truth(bag.resolve().parent)
+            live = _recorded_keyframes(Path(tmp) / "keyframes.jsonl")
+            ate_lines.append(f"keyframe ATE per segment (aligned; keyframes): the node {_ate_line(gt, bag.name, live)}")
+            if not args.no_pipeline:
+                offline: dict[str, list] = {}
+                for kf in keyframes:
+                    offline.setdefault(kf.segment_id, []).append(kf)
+                ate_lines.append("  the pipeline alone " + _ate_line(gt, bag.name, {
+                    seg: (np.array([k.stamp_ns for k in kfs], np.int64), np.array([k.T_odom_keyframe for k in kfs]))
+                    for seg, kfs in offline.items()}))
     print(f"machine: {os.cpu_count()} cores; KISS-ICP threads: {args.threads}")
     print(f"agent node (real processes, replay at {args.rate:g} x real time): {node['cpu_s']:.1f} CPU-s; "
           f"done {max(node['done_after_player_s'], 0):.1f} s "
@@ -152,6 +221,8 @@ def main() -> int:
         print(f"pipeline alone (this process, bag decoding included): {pipeline_cpu_s:.1f} CPU-s = "
               f"{pipeline_cpu_s / sensor_s:.2f} cores; {len(keyframes)} keyframes")
         print(f"node / pipeline: {node['cpu_s'] / pipeline_cpu_s:.2f} (1.0: the node adds nothing to its pipeline)")
+    for line in ate_lines:
+        print(line)
     return 0
 
 
