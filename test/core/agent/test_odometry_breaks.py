@@ -146,3 +146,62 @@ def test_long_gap_is_not_linked():
     pipe = _pipeline()
     kfs = _run(pipe, before + after)
     assert pipe.segments == ["r", "r#1"] and all(k.link is None for k in kfs)
+
+
+def _swept_scans(world: np.ndarray, rng: np.random.Generator, num: int, yaw_rate_radps: float) -> list[Scan]:
+    """Scans of a rotating LiDAR (one 0.1 s sweep each, per-point times by azimuth, the
+    stamp at the sweep's start) moving +x at SPEED_MPS and yawing at ``yaw_rate_radps``
+    about itself: every point is seen from the pose of its instant."""
+    out = []
+    for k in range(num):
+        local0 = world - np.array([k * SPEED_MPS * 0.1, 0.0, 1.8])
+        near = local0[np.linalg.norm(local0, axis=1) < 50]
+        near = near[rng.random(len(near)) < 0.5]
+        t = (np.arctan2(near[:, 1], near[:, 0]) + np.pi) / (2 * np.pi) * 0.1  # azimuth -> time in the sweep
+        yaw = yaw_rate_radps * (k * 0.1 + t)
+        # the sensor at time t: yawed by `yaw` about its own position, which moves along x
+        p = near - np.c_[SPEED_MPS * t, np.zeros_like(t), np.zeros_like(t)]
+        c, s = np.cos(yaw), np.sin(yaw)
+        pts = np.c_[c * p[:, 0] + s * p[:, 1], -s * p[:, 0] + c * p[:, 1], p[:, 2]]
+        out.append(Scan(stamp_ns=1_000_000_000 + k * 100_000_000, points=pts + rng.normal(0, 0.01, pts.shape),
+                        times_s=t))
+    return out
+
+
+def _errors_from_scan_1(scans: list[Scan], keep: list[int], yaw_rate_radps: float) -> tuple[np.ndarray, list, dict]:
+    """Position errors [m] of the kept scans relative to scan 1 (the first deskewed one; the
+    first sets the frame half a sweep off), the velocities [m/s] a restart's link would take
+    after each, and the odometry's counters."""
+    from automerge_core.agent.odometry import GravityConfig, Odometry
+
+    od = Odometry(OdometryConfig(), GravityConfig(mode="none"))
+    T, speeds = {}, []
+    for k in keep:
+        T[k] = od.register(scans[k]).T_odom_sensor
+        state = od.motion_state()
+        if state is not None:
+            speeds.append(np.linalg.norm(state.delta[:3, 3]) / state.frame_dt_s)
+    yaw1 = yaw_rate_radps * 0.1  # the truth: scan k at x = k m, yawed by the rate times its stamp
+    R1 = np.array([[np.cos(yaw1), np.sin(yaw1)], [-np.sin(yaw1), np.cos(yaw1)]])  # world -> scan 1
+    err = [np.linalg.norm((np.linalg.inv(T[1]) @ T[k])[:2, 3] - R1 @ [(k - 1) * SPEED_MPS * 0.1, 0.0])
+           for k in keep[1:]]
+    return np.array(err), speeds, od.stats
+
+
+def test_scans_shed_irregularly_keep_the_constant_velocity_model() -> None:
+    """A live agent behind its sensor sheds scans (every other one, then its backlog's densest),
+    and a driver loses some: the intervals become irregular. The constant-velocity prediction
+    and the deskew must take the motion over the interval the last increment spans, not over
+    the mean period, which lags behind: with it, a 40 % random drop gave seg_00 of the demo
+    2.8 m of ATE against 0.4 m (docs/results.md), and here the shed turn drifted 0.4 m more
+    than the full one."""
+    rng = np.random.default_rng(6)
+    world = _street(rng, 160.0)
+    yaw_rate = 1.0  # rad/s: a turn, where a wrong deskew shows
+    scans = _swept_scans(world, rng, 120, yaw_rate)
+    full_err, _, _ = _errors_from_scan_1(scans, list(range(len(scans))), yaw_rate)
+    keep = [k for k in range(len(scans)) if k < 10 or k % 7 not in (1, 2, 4)]  # intervals of 0.1, 0.2, 0.3 s
+    err, speeds, stats = _errors_from_scan_1(scans, keep, yaw_rate)
+    assert stats["failures"] == 0
+    assert err.max() < full_err.max() + 0.05, (err.max(), full_err.max())  # shedding costs nothing here
+    np.testing.assert_allclose(speeds[10:], SPEED_MPS, rtol=0.15)  # a restart's link (with the mean period: 3.6-22)

@@ -341,9 +341,9 @@ class OdometryLink:
 class MotionState:
     """What a link across a restart is predicted from: the last scan of a chain.
 
-    stamp_ns: its stamp; T_odom_sensor: its pose (4, 4); delta: motion over one
-    frame period (4, 4) and frame_dt_s that period [s]; predicted_s: how long the
-    chain had run on predictions before it [s].
+    stamp_ns: its stamp; T_odom_sensor: its pose (4, 4); delta: its last increment
+    (4, 4) and frame_dt_s the interval that increment spans [s]; predicted_s: how long
+    the chain had run on predictions before it [s].
     """
 
     stamp_ns: int
@@ -582,7 +582,10 @@ class Odometry:
         self._kiss: KissICP = self._new_kiss()
         self._kiss_prev = np.eye(4)
         self._prev_stamp_ns: int | None = None
-        self._frame_dt_s: float | None = None
+        self._frame_dt_s: float | None = None  # the scan period, a running mean of the intervals [s]
+        # the interval [s] that KISS-ICP's last_delta and the chain's last increment span: the
+        # last one, which a live agent's shedding or a lost scan makes irregular
+        self._delta_dt_s: float | None = None
         self._num_frames = 0
         self._prev_speed = 0.0
         self._ground_ref_odom: np.ndarray | None = None
@@ -602,10 +605,10 @@ class Odometry:
     def motion_state(self) -> MotionState | None:
         """The chain's last scan, for a link to the piece after a restart (None before
         two scans: no velocity yet)."""
-        if self._num_frames < 2 or self._prev_stamp_ns is None or not self._frame_dt_s:
+        if self._num_frames < 2 or self._prev_stamp_ns is None or not self._delta_dt_s:
             return None
         return MotionState(self._prev_stamp_ns, self.T_odom_sensor.copy(), self._chain_delta.copy(),
-                           float(self._frame_dt_s), self._predicted_s)
+                           float(self._delta_dt_s), self._predicted_s)
 
     # ------------------------------------------------------------------ inputs
     def add_imu(self, sample: ImuSample) -> None:
@@ -639,11 +642,15 @@ class Odometry:
         dt = None if self._prev_stamp_ns is None else (stamp - self._prev_stamp_ns) * 1e-9
         period = self._frame_dt_s or dt
         kiss = self._kiss
-        # constant-velocity prediction scaled to the actual interval (dropped scans)
-        if dt is not None and self._frame_dt_s and self._num_frames >= 2:
-            ratio = dt / self._frame_dt_s
+        # Constant-velocity prediction scaled to the actual interval (shed or lost scans):
+        # the ratio is to the interval the last increment spans, not to the mean period,
+        # which lags behind irregular intervals, and the deskew below takes the scaled
+        # increment over dt. Within 20 % (a regular sensor's jitter) both stay as they were.
+        if dt is not None and self._delta_dt_s and self._num_frames >= 2:
+            ratio = dt / self._delta_dt_s
             if abs(ratio - 1.0) > 0.2:
                 kiss.last_delta = _scale_motion(kiss.last_delta, ratio)
+                period = dt
         # Deskew to the middle of the sweep: registration errors of the motion used
         # for deskewing then cancel to first order (referring to the sweep's start
         # feeds them back into the next scan's motion), and undeskewed first scans
@@ -725,6 +732,7 @@ class Odometry:
 
         if dt is not None and dt > 0:
             self._frame_dt_s = dt if self._frame_dt_s is None else 0.8 * self._frame_dt_s + 0.2 * dt
+            self._delta_dt_s = dt
         self._kiss_prev = T_kiss.copy()
         self._prev_stamp_ns = stamp
         self._num_frames += 1
