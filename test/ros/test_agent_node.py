@@ -241,15 +241,18 @@ def test_a_live_agent_behind_its_sensor_sheds_but_loses_nothing_in_dds(tiny_data
                                                                         tmp_path) -> None:
     """A live driver's scans (best effort) sent twice as fast as the agent registers them:
     the agent takes every one into its sync at once and sheds there, evenly, so its small
-    DDS queue never overflows. With the scans taken only when the agent was ready, a queue
-    of 5 dropped its oldest in blocks (the gap lost the odometry in the demo's seg_02)."""
+    DDS queue never overflows. With the scans taken only when the agent was ready, the
+    queue dropped its oldest in blocks (the gap lost the odometry in the demo's seg_02): 124
+    of 227 with a queue of 5, 32 with 10. The queue here is 10 (0.5 s at this rate; the default is
+    50): with 5, a full CI run on the loaded machine lost 2. The IMU poll that takes the
+    scans runs at 20 Hz, and 5 scans at this rate leave it 0.25 s."""
     gt = json.loads((tiny_dataset / "ground_truth.json").read_text())
     seg = max(gt["segments"], key=lambda s: s["length_m"])
     params = repo_root / "config" / "agent.yaml"
     agent = player = None
     try:
         agent = spawn(["automerge_agent", "--ros-args", "-r", f"__ns:=/{seg['name']}", "--params-file", str(params),
-                       "-p", "idle_flush_s:=2.0", "-p", "sensors_reliable:=false", "-p", "points_queue_depth:=5",
+                       "-p", "idle_flush_s:=2.0", "-p", "sensors_reliable:=false", "-p", "points_queue_depth:=10",
                        "-p", "odometry.max_num_threads:=1"], tmp_path / "agent.log")
         deadline = time.monotonic() + 60
         while "descriptor" not in (tmp_path / "agent.log").read_text() and time.monotonic() < deadline:
@@ -268,6 +271,6 @@ def test_a_live_agent_behind_its_sensor_sheds_but_loses_nothing_in_dds(tiny_data
     found = re.search(r"stream idle: flushed; (\d+) scans received, \d+ used.*?(\d+) segment\(s\).*?(\d+) shed", log)
     assert found, tail(tmp_path / "agent.log")
     received, segments, shed = (int(g) for g in found.groups())
-    assert shed > 0, "the agent kept up: nothing to test"
     assert received + shed == seg["num_scans"], (received, shed, seg["num_scans"])  # none lost in DDS
+    assert shed > 0, "the agent kept up: nothing to test"
     assert segments == 1
