@@ -192,9 +192,9 @@ def test_scans_shed_irregularly_keep_the_constant_velocity_model() -> None:
     """A live agent behind its sensor sheds scans (every other one, then its backlog's densest),
     and a driver loses some: the intervals become irregular. The constant-velocity prediction
     and the deskew must take the motion over the interval the last increment spans, not over
-    the mean period, which lags behind: with it, a 40 % random drop gave seg_00 of the demo
-    2.8 m of ATE against 0.4 m (docs/results.md), and here the shed turn drifted 0.4 m more
-    than the full one."""
+    the mean period, which lags behind: with it, 40 % of the demo's seg_00 dropped at random
+    gave 0.59-2.68 m of ATE against 0.34-0.65 m now (bench/odometry_drops.py, four seeds),
+    and here the shed turn drifted 0.27 m more than the full one (0.89 against 0.62 m)."""
     rng = np.random.default_rng(6)
     world = _street(rng, 160.0)
     yaw_rate = 1.0  # rad/s: a turn, where a wrong deskew shows
