@@ -144,7 +144,7 @@ def _recorded_keyframes(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:
 
 
 def _ate_line(gt, recording: str, keyframes: dict[str, tuple[np.ndarray, np.ndarray]]) -> str:
-    """'seg: ATE m (n keyframes)' per segment, after one rigid alignment with the truth of
+    """'SEG ATE m (KEYFRAMES)' per segment, after one rigid alignment with the truth of
     ``recording`` (the bag's name; the node's segments are named after its namespace)."""
     from automerge_core.eval.metrics import ate_rmse
 
