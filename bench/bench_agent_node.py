@@ -65,11 +65,16 @@ def _replay(bag: Path, threads: int, log_dir: Path, timeout_s: float, rate: floa
     try:
         return _replay_with(bag, threads, agent_log, player_log, env, timeout_s, rate, reliable)
     finally:
-        echo.send_signal(2)
-        try:
-            echo.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            echo.kill()
+        _stop(echo)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    """SIGINT (a node's clean shutdown), then SIGKILL if it has not exited in 15 s."""
+    proc.send_signal(2)
+    try:
+        proc.wait(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
 
 
 def _replay_with(bag: Path, threads: int, agent_log: Path, player_log: Path, env: dict, timeout_s: float,
@@ -121,11 +126,7 @@ def _replay_with(bag: Path, threads: int, agent_log: Path, player_log: Path, env
                 "scans": int(flushed.group(1)), "used": int(flushed.group(2)), "segments": int(flushed.group(3)),
                 "keyframes": int(flushed.group(4)), "shed": int(flushed.group(5))}
     finally:
-        agent.send_signal(2)
-        try:
-            agent.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            agent.kill()
+        _stop(agent)
 
 
 def _recorded_keyframes(path: Path) -> dict[str, tuple[np.ndarray, np.ndarray]]:

@@ -207,6 +207,16 @@ def encode_descriptor(descriptor: np.ndarray, encoding: str = "int8") -> tuple[i
     return code, empty, _INT8_HEADER.pack(float(offset), float(scale)) + packed.astype(np.uint8).tobytes()
 
 
+def _offset_and_scale(data: bytes, name: str, max_scale: float, max_label: str) -> tuple[float, float]:
+    """The (offset, scale) header of an int8 or int4 payload, checked: a unit vector's entries
+    lie in [-1, 1], so |offset| <= 1 and 0 < scale <= ``max_scale`` (``max_label``)."""
+    offset, scale = _INT8_HEADER.unpack_from(data)
+    if not (math.isfinite(offset) and math.isfinite(scale) and 0.0 < scale <= max_scale and abs(offset) <= 1.0):
+        raise Rejection("bad_payload", f"{name} offset {offset} and scale {scale} (|offset| <= 1 and "
+                                       f"0 < scale <= {max_label} required)")
+    return offset, scale
+
+
 def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray | memoryview, dim: int,
                       limits: KeyframeLimits = _LIMITS) -> np.ndarray:
     """The (dim,) float32 descriptor of a message's ``descriptor_encoding``, ``descriptor[]``
@@ -243,11 +253,7 @@ def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray 
         if len(data) != _INT8_HEADER.size + (dim + 1) // 2:
             raise Rejection("bad_payload", f"{len(data)} payload bytes for {dim} int4 entries "
                                            f"({_INT8_HEADER.size + (dim + 1) // 2} expected)")
-        offset, scale = _INT8_HEADER.unpack_from(data)
-        if not (math.isfinite(offset) and math.isfinite(scale) and 0.0 < scale <= _MAX_INT4_SCALE
-                and abs(offset) <= 1.0):
-            raise Rejection("bad_payload", f"int4 offset {offset} and scale {scale} (|offset| <= 1 and "
-                                           f"0 < scale <= 1/7 required)")
+        offset, scale = _offset_and_scale(data, "int4", _MAX_INT4_SCALE, "1/7")
         packed = np.frombuffer(data, dtype=np.uint8, offset=_INT8_HEADER.size)
         nibbles = np.empty(2 * packed.size, np.int8)
         nibbles[0::2], nibbles[1::2] = packed & 0xF, packed >> 4
@@ -265,12 +271,8 @@ def decode_descriptor(encoding: int, values: object, payload: bytes | bytearray 
         if len(data) != _INT8_HEADER.size + dim:
             raise Rejection("bad_payload", f"{len(data)} payload bytes for {dim} int8 entries "
                                            f"({_INT8_HEADER.size + dim} expected)")
-        offset, scale = _INT8_HEADER.unpack_from(data)
         # a unit vector's entries span at most [-1, 1]: 254 steps of at most 1/127
-        if not (math.isfinite(offset) and math.isfinite(scale) and 0.0 < scale <= _MAX_INT8_SCALE
-                and abs(offset) <= 1.0):
-            raise Rejection("bad_payload", f"int8 offset {offset} and scale {scale} (|offset| <= 1 and "
-                                           f"0 < scale <= 1/127 required)")
+        offset, scale = _offset_and_scale(data, "int8", _MAX_INT8_SCALE, "1/127")
         codes = np.frombuffer(data, dtype=np.int8, offset=_INT8_HEADER.size)
         v = (np.float32(offset) + np.float32(scale) * codes.astype(np.float32)).astype(np.float32)
         bound = 0.5 * scale * math.sqrt(dim)  # ||error|| <= half a step per entry
