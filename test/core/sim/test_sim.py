@@ -272,3 +272,35 @@ def test_kitti_export(tmp_path):
     _, T_world = gt.poses("seg_00")
     T = read_kitti_poses(seq / "poses.txt")
     np.testing.assert_allclose(T, np.einsum("ij,njk->nik", inv_T(T_world[0]), T_world), atol=1e-4)
+
+
+def test_a_part_of_a_dataset_is_that_part_byte_for_byte(tiny, tmp_path):
+    """`automerge sim --segments`: the named segments' bags exactly as in the whole dataset
+    (their messages, byte for byte), the ground truth with those segments and the overlaps
+    among them only; an unknown name is refused naming the preset's segments."""
+    from rosbags.rosbag2 import Reader
+
+    from automerge_core.errors import InputError
+    from automerge_core.sim.generate import generate_dataset
+
+    whole = load_ground_truth(tiny)
+    names = sorted(whole.segments)
+    part = names[1:]
+    assert len(part) >= 2
+    gt = generate_dataset(tmp_path / "part", "tiny", SEED, progress=False, segments=list(reversed(part)))
+    assert sorted(gt.segments) == part
+    assert not (tmp_path / "part" / names[0]).exists()
+    among = [o for o in whole.overlaps if o["a"] in part and o["b"] in part]
+    assert gt.overlaps == among and len(among) < len(whole.overlaps)
+    entries = {s["name"]: s for s in json.loads((tiny / "ground_truth.json").read_text())["segments"]}
+    for s in json.loads((tmp_path / "part" / "ground_truth.json").read_text())["segments"]:
+        assert s == entries[s["name"]]
+    for name in part:
+        assert (tmp_path / "part" / "ground_truth" / f"{name}.tum").read_bytes() == \
+            (tiny / "ground_truth" / f"{name}.tum").read_bytes()
+        with Reader(tiny / name) as a, Reader(tmp_path / "part" / name) as b:
+            msgs_a = [(c.topic, t, bytes(raw)) for c, t, raw in a.messages()]
+            msgs_b = [(c.topic, t, bytes(raw)) for c, t, raw in b.messages()]
+        assert msgs_a == msgs_b and len(msgs_a) > 100
+    with pytest.raises(InputError, match="seg_99.*seg_00"):
+        generate_dataset(tmp_path / "bad", "tiny", SEED, progress=False, segments=["seg_99"])

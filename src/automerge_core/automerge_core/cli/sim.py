@@ -23,6 +23,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--plot", action="store_true", help="also write DIR/plots/world.png and scan.png")
     parser.add_argument("--plot-only", action="store_true", help="only write the plots (no bags)")
     parser.add_argument("--overwrite", action="store_true", help="replace a non-empty output directory")
+    parser.add_argument("--segments", default=None, metavar="NAMES",
+                        help="comma-separated segments to write (seg_00,seg_03,...), each exactly as in the "
+                             "whole dataset; the ground truth lists them and their overlaps (default: all). "
+                             "A part of the 110 km city preset for the full agent pipeline")
     parser.add_argument("--city", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a field of the preset's city (automerge_core.sim.world.CityConfig), "
                              "repeatable: --city template_dropout=0.1 --city jitter_m=2 (the look-alike "
@@ -66,7 +70,9 @@ def run(args: argparse.Namespace) -> int:
         from automerge_core.sim.generate import generate_dataset
 
         gt = generate_dataset(args.out, preset_with_city(args.preset, args.city), args.seed, lidar=args.lidar,
-                              storage=args.storage, kitti=args.kitti, overwrite=args.overwrite)
+                              storage=args.storage, kitti=args.kitti, overwrite=args.overwrite,
+                              segments=[n.strip() for n in args.segments.split(",") if n.strip()]
+                              if args.segments is not None else None)
         km = sum(s["length_m"] for s in gt.segments.values()) / 1000
         print(f"{args.out}: {len(gt.segments)} segments, {km:.2f} km, {len(gt.overlaps)} overlaps")
     if args.plot or args.plot_only:

@@ -11,7 +11,7 @@ import json
 import logging
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -153,9 +153,16 @@ def _params(preset: SimPreset, model: LidarModel, seed: int) -> dict:
 
 def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *, lidar: str | None = None,
                      storage: str = "sqlite3", kitti: bool = False, overwrite: bool = False,
-                     progress: bool = True) -> GroundTruth:
+                     progress: bool = True, segments: Sequence[str] | None = None) -> GroundTruth:
     """Write DIR/<segment>/ (rosbag2), DIR/ground_truth.json, DIR/ground_truth/<segment>.tum
-    and, with `kitti`, DIR/kitti/<segment>/ (velodyne/*.bin + poses.txt)."""
+    and, with `kitti`, DIR/kitti/<segment>/ (velodyne/*.bin + poses.txt).
+
+    ``segments``: only these of the preset's segments (names as ``build_scenario`` gives
+    them, seg_00, seg_01, ...), byte for byte as in the whole dataset (every segment's
+    noise has its own seed); the ground truth then lists those segments and the overlaps
+    among them. A part of a large preset (the city's 110 km) for the full agent pipeline.
+    None: every segment.
+    """
     from tqdm import tqdm
 
     from automerge_core.io.rosbag import BagWriter
@@ -163,6 +170,15 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
     if isinstance(preset, str):
         preset = get_preset(preset)
     model = get_lidar_model(lidar or preset.lidar)
+    if segments is not None:
+        wanted = list(dict.fromkeys(segments))  # the caller's order does not matter, duplicates neither
+        if not wanted:
+            raise InputError("segments: name at least one segment")
+        names = [f"seg_{i:02d}" for i in range(len(preset.segment_plan(seed)))]
+        unknown = sorted(set(wanted) - set(names))
+        if unknown:
+            raise InputError(f"segments {', '.join(unknown)} are not in preset {preset.name!r} "
+                             f"(seed {seed}): it has {names[0]}..{names[-1]}")
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -178,12 +194,14 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
              len(scen.names), sum(t.length_m for t in scen.trajectories) / 1000, len(scen.world.objects),
              time.perf_counter() - t0)
     caster = RayCaster(scen.world, model)
-    total = sum(len(scen.scan_times(i, model)) for i in range(len(scen.names)))
+    chosen = [i for i, name in enumerate(scen.names) if segments is None or name in wanted]
+    total = sum(len(scen.scan_times(i, model)) for i in chosen)
     bar = tqdm(total=total, unit="scan", desc=f"sim {preset.name}", disable=not progress)
     seg_entries = []
     plan = preset.segment_plan(seed)
     period_ns = int(round(model.period_s * 1e9))
-    for i, name in enumerate(scen.names):
+    for i in chosen:
+        name = scen.names[i]
         traj = scen.trajectories[i]
         times = scen.scan_times(i, model)
         start_ns = scen.start_stamp_ns(i)
@@ -251,7 +269,8 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
         })
     bar.close()
     gt = {"preset": preset.name, "seed": int(seed), "lidar": model.name, "params": _params(preset, model, seed),
-          "segments": seg_entries, "overlaps": scen.overlaps}
+          "segments": seg_entries,
+          "overlaps": [o for o in scen.overlaps if {o["a"], o["b"]} <= {scen.names[i] for i in chosen}]}
     (out / "ground_truth.json").write_text(json.dumps(gt, indent=1))
     log.info("wrote %s: %d scans in %.1fs", out, total, time.perf_counter() - t0)
     return load_ground_truth(out)
