@@ -5,6 +5,7 @@
     python bench/city_scale.py --work /tmp/city --segments seg_00,seg_03 --live-rate
     python bench/city_scale.py --work /tmp/demo1 --preset demo --seed 1 --compare-full /tmp/lvo/offline/report.json
     python bench/city_scale.py --calibration                         # the drift model against the agent's
+    python bench/city_scale.py --calibration --calibration-bags /tmp/city10/bags --calibration-merged /tmp/city10/full
 
 The agents' output is generated at keyframe level (automerge_core.sim.keyframes: sub-maps
 ray cast with the preset's LiDAR and accumulated like the agent's, keyframes every 5 m with
@@ -569,9 +570,15 @@ def plot_map(data: Dataset, res: dict[str, Any], prefix: Path) -> Path:
     return out
 
 
-def calibration(lvo: Path = Path("/tmp/lvo")) -> str:
+def calibration(bags: Path = Path("/tmp/lvo/data/demo_seed1"), merged: Path = Path("/tmp/lvo/offline"),
+                distances_m: tuple[float, ...] = (10, 50, 100, 200, 400, 800, 1600)) -> str:
     """The drift model (automerge_core.sim.keyframes.OdometryDriftConfig) against the full
-    agent pipeline's odometry on demo seed 1: relative pose errors of keyframe pairs d apart."""
+    agent pipeline's odometry: relative pose errors of keyframe pairs d apart.
+
+    ``bags``: an `automerge sim` output (its ground truth names the preset and seed);
+    ``merged``: the `automerge merge` output of those bags (odometry/<segment>.tum). The model
+    side drifts the same segments' true keyframe paths, four draws each. A distance longer
+    than every segment prints no row."""
     from scipy.spatial.transform import Rotation
 
     from automerge_core.descriptor.dataset import keyframe_indices
@@ -582,9 +589,9 @@ def calibration(lvo: Path = Path("/tmp/lvo")) -> str:
     from automerge_core.sim.keyframes import OdometryDriftConfig, drift_poses
     from automerge_core.sim.lidar import get_lidar_model
 
-    def stats(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict[int, dict[str, float]]:
+    def stats(pairs: list[tuple[np.ndarray, np.ndarray]]) -> dict[float, dict[str, float]]:
         out = {}
-        for d in (10, 50, 100, 200, 400):
+        for d in distances_m:
             r: dict[str, list[float]] = {k: [] for k in ("yaw", "along", "lat", "z", "tilt")}
             for T, G in pairs:
                 dist = np.r_[0, np.cumsum(np.linalg.norm(np.diff(G[:, :3, 3], axis=0), axis=1))]
@@ -601,29 +608,42 @@ def calibration(lvo: Path = Path("/tmp/lvo")) -> str:
                     r["along"].append(dt[0] * u[0] + dt[1] * u[1])
                     r["lat"].append(-dt[0] * u[1] + dt[1] * u[0])
                     r["z"].append(dt[2])
-            out[d] = {"yaw_std_deg": float(np.std(r["yaw"])), "along_mean_m": float(np.mean(r["along"])),
-                      "along_std_m": float(np.std(r["along"])), "lateral_std_m": float(np.std(r["lat"])),
-                      "vertical_std_m": float(np.std(r["z"])), "tilt_median_deg": float(np.median(r["tilt"]))}
+            if r["yaw"]:
+                out[d] = {"pairs": float(len(r["yaw"])), "yaw_std_deg": float(np.std(r["yaw"])),
+                          "along_mean_m": float(np.mean(r["along"])), "along_std_m": float(np.std(r["along"])),
+                          "lateral_std_m": float(np.std(r["lat"])), "vertical_std_m": float(np.std(r["z"])),
+                          "tilt_median_deg": float(np.median(r["tilt"]))}
         return out
 
-    gt = load_ground_truth(lvo / "data" / "demo_seed1")
-    agent = []
-    for f in sorted((lvo / "offline" / "odometry").glob("*.tum")):
+    gt = load_ground_truth(bags)
+    agent, names = [], []
+    for f in sorted((merged / "odometry").glob("*.tum")):
+        if f.stem.split("#")[0] not in gt.segments:  # (a piece "seg_02#1" reads seg_02's truth)
+            continue
         st, T = read_tum(f)
         agent.append((T, gt.poses_at(f.stem, st)))
-    scen = build_scenario("demo", 1)
-    model = get_lidar_model("vlp16")
+        names.append(f.stem)
+    if not agent:
+        raise SystemExit(f"{merged / 'odometry'}: no odometry of {bags}'s segments")
+    scen = build_scenario(gt.preset, gt.seed)
+    model = get_lidar_model(gt.lidar)
     model_pairs = []
     for rep in range(4):
-        for i in range(len(scen.names)):
+        for i, name in enumerate(scen.names):
+            if name not in {n.split("#")[0] for n in names}:
+                continue
             T = scen.trajectories[i].poses(scen.scan_times(i, model))
             G = T[keyframe_indices(T, 5.0)]
             model_pairs.append((drift_poses(G, OdometryDriftConfig(), np.random.default_rng([rep, i])), G))
     a, m = stats(agent), stats(model_pairs)
-    keys = list(a[10])
-    lines = ["| d [m] | " + " | ".join(f"{k} agent / model" for k in keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    keys = [k for k in next(iter(a.values())) if k != "pairs"]
+    lines = [f"{gt.preset} seed {gt.seed}, {len(names)} segments ({', '.join(names)}): the agent's odometry "
+             f"({merged}) against the model's (four draws)", "",
+             "| d [m] | pairs | " + " | ".join(f"{k} agent / model" for k in keys) + " |",
+             "|---" * (len(keys) + 2) + "|"]
     for d in a:
-        lines.append(f"| {d} | " + " | ".join(f"{a[d][k]:.3f} / {m[d][k]:.3f}" for k in keys) + " |")
+        lines.append(f"| {d:g} | {a[d]['pairs']:.0f} | "
+                     + " | ".join(f"{a[d][k]:.3f} / {m[d][k]:.3f}" for k in keys) + " |")
     return "\n".join(lines)
 
 
@@ -657,10 +677,16 @@ def main() -> int:
     ap.add_argument("--compare-full", type=Path, default=None,
                     help="report.json of the full pipeline on the same preset/seed (automerge merge --ground-truth)")
     ap.add_argument("--plots", default=str(ROOT / "docs" / "city_scale"), help="plot file prefix ('': none)")
-    ap.add_argument("--calibration", action="store_true", help="print the drift model against the agent's, exit")
+    ap.add_argument("--calibration", action="store_true",
+                    help="print the drift model against the agent's odometry (--calibration-bags, "
+                         "--calibration-merged), exit")
+    ap.add_argument("--calibration-bags", type=Path, default=Path("/tmp/lvo/data/demo_seed1"),
+                    help="--calibration: an `automerge sim` output (default /tmp/lvo/data/demo_seed1)")
+    ap.add_argument("--calibration-merged", type=Path, default=Path("/tmp/lvo/offline"),
+                    help="--calibration: `automerge merge --out` of those bags (default /tmp/lvo/offline)")
     args = ap.parse_args()
     if args.calibration:
-        print(calibration())
+        print(calibration(args.calibration_bags, args.calibration_merged))
         return 0
     if args.work is None:
         ap.error("--work is required")
