@@ -464,6 +464,8 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("sub-map points (median): full / wire",
          f"{res['submap_points_median']:.0f} / {res['wire_points_median']:.0f}"),
     ]
+    if res.get("overrides"):
+        rows.insert(1, ("server parameters overridden (--set)", ", ".join(res["overrides"])))
     lines = ["| figure | value |", "|---|---|"] + [f"| {a} | {b} |" for a, b in rows]
     lines += ["", "| keyframes held | updates | p50 s | p95 s | max s |", "|---|---|---|---|---|"]
     for b, p in res["update_s_by_1000"].items():
@@ -647,6 +649,34 @@ def calibration(bags: Path = Path("/tmp/lvo/data/demo_seed1"), merged: Path = Pa
     return "\n".join(lines)
 
 
+def with_overrides(config: Any, items: list[str]) -> Any:
+    """``config`` (a ServerConfig) with ``SECTION.NAME=VALUE`` overrides, the values read as
+    YAML (0.1, true, [1, 2]); an unknown name or a bad value fails as from_dict does."""
+    import yaml
+
+    from automerge_core.config import from_dict, to_dict
+
+    if not items:
+        return config
+    data = to_dict(config)
+    for item in items:
+        key, sep, text = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set {item!r}: expected SECTION.NAME=VALUE")
+        *path, name = key.split(".")
+        node = data
+        for part in path:
+            if not isinstance(node.get(part), dict):
+                raise SystemExit(f"--set {item!r}: no section {part!r}")
+            node = node[part]
+        if name not in node:
+            raise SystemExit(f"--set {item!r}: no parameter {name!r} (there are {sorted(node)})")
+        node[name] = yaml.safe_load(text)
+    out = from_dict(type(config), data)
+    out.validate()
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="city")
@@ -676,6 +706,9 @@ def main() -> int:
     ap.add_argument("--profile-at", type=int, default=0, help="cProfile the first update at this many keyframes")
     ap.add_argument("--compare-full", type=Path, default=None,
                     help="report.json of the full pipeline on the same preset/seed (automerge merge --ground-truth)")
+    ap.add_argument("--set", action="append", default=[], metavar="SECTION.NAME=VALUE",
+                    help="override a server parameter of config/server.yaml, repeatable "
+                         "(clustering.merge_back_ratio=0.1; a diagnostic, printed with the table)")
     ap.add_argument("--plots", default=str(ROOT / "docs" / "city_scale"), help="plot file prefix ('': none)")
     ap.add_argument("--calibration", action="store_true",
                     help="print the drift model against the agent's odometry (--calibration-bags, "
@@ -702,6 +735,7 @@ def main() -> int:
     from automerge_core.node_config import load_node_parameters
 
     server_config, server_node_config = load_node_parameters(ROOT / "config" / "server.yaml", "automerge_server")
+    server_config = with_overrides(server_config, args.set)
     budget_s = args.verify_budget_s
     if budget_s is None:
         budget_s = server_node_config.update_verify_budget_s if args.live_rate else 0.0
@@ -712,6 +746,7 @@ def main() -> int:
                    progress_file=args.work / ("city_scale" + ("_live" if args.live_rate else "") + "_progress.json"))
     res["total_s"] = time.perf_counter() - t0
     res["command"] = " ".join(sys.argv)
+    res["overrides"] = list(args.set)
     full = full_pipeline_figures(args.compare_full) if args.compare_full else None
     res["full_pipeline"] = full
     print(markdown(res, full))
