@@ -649,34 +649,6 @@ def calibration(bags: Path = Path("/tmp/lvo/data/demo_seed1"), merged: Path = Pa
     return "\n".join(lines)
 
 
-def with_overrides(config: Any, items: list[str]) -> Any:
-    """``config`` (a ServerConfig) with ``SECTION.NAME=VALUE`` overrides, the values read as
-    YAML (0.1, true, [1, 2]); an unknown name or a bad value fails as from_dict does."""
-    import yaml
-
-    from automerge_core.config import from_dict, to_dict
-
-    if not items:
-        return config
-    data = to_dict(config)
-    for item in items:
-        key, sep, text = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set {item!r}: expected SECTION.NAME=VALUE")
-        *path, name = key.split(".")
-        node = data
-        for part in path:
-            if not isinstance(node.get(part), dict):
-                raise SystemExit(f"--set {item!r}: no section {part!r}")
-            node = node[part]
-        if name not in node:
-            raise SystemExit(f"--set {item!r}: no parameter {name!r} (there are {sorted(node)})")
-        node[name] = yaml.safe_load(text)
-    out = from_dict(type(config), data)
-    out.validate()
-    return out
-
-
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="city")
@@ -732,6 +704,7 @@ def main() -> int:
           f"generation {data.generation_s:.0f} s", flush=True)
     if args.generate_only:
         return 0
+    from automerge_core.config import with_overrides
     from automerge_core.node_config import load_node_parameters
 
     server_config, server_node_config = load_node_parameters(ROOT / "config" / "server.yaml", "automerge_server")

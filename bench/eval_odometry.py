@@ -26,28 +26,15 @@ import subprocess
 from pathlib import Path
 
 import numpy as np
-import yaml
 from scipy.spatial.transform import Rotation
 
-from automerge_core.agent.pipeline import AgentConfig
-from automerge_core.config import flatten, from_dict, to_dict, unflatten
+from automerge_core.config import with_overrides
 from automerge_core.eval.metrics import rigid_align
 from automerge_core.io.rosbag import iter_sensor_data
 from automerge_core.agent.odometry import Odometry
 from automerge_core.types import Scan
 
 _UP = np.array([0.0, 0.0, 1.0])
-
-
-def _with_overrides(cfg: AgentConfig, items: list[str]) -> AgentConfig:
-    """``SECTION.NAME=VALUE`` overrides (YAML values), validated like a config file."""
-    flat = flatten(to_dict(cfg))
-    for item in items:
-        key, _, value = item.partition("=")
-        if key not in flat:
-            raise SystemExit(f"--set {item}: no parameter {key!r}")
-        flat[key] = yaml.safe_load(value)
-    return from_dict(AgentConfig, unflatten(flat))
 
 
 def tilt_errors(P: np.ndarray, G: np.ndarray, skip: int, window_m: float = 50.0) -> dict[str, np.ndarray]:
@@ -108,7 +95,7 @@ def main() -> int:
 
     from automerge_core.node_config import load_node_parameters
 
-    cfg = _with_overrides(load_node_parameters(args.config, "automerge_agent")[0], args.set)
+    cfg = with_overrides(load_node_parameters(args.config, "automerge_agent")[0], args.set)
     gt = load_ground_truth(args.work)
     names = args.segments.split(",") if args.segments else sorted(gt.segments)
     total: dict[str, list[np.ndarray]] = {}

@@ -23,8 +23,8 @@ from typing import Any, TypeVar
 
 from automerge_core.errors import ConfigError
 
-__all__ = ["from_dict", "to_dict", "load_yaml", "flatten", "unflatten", "dump_yaml", "read_parameter_file",
-           "split_parameters"]
+__all__ = ["from_dict", "to_dict", "load_yaml", "flatten", "unflatten", "with_overrides", "dump_yaml",
+           "read_parameter_file", "split_parameters"]
 
 T = TypeVar("T")
 
@@ -140,6 +140,22 @@ def unflatten(d: dict[str, Any]) -> dict[str, Any]:
             node = node.setdefault(p, {})
         node[leaf] = v
     return out
+
+
+def with_overrides(config: T, items: list[str]) -> T:
+    """``config`` (a config dataclass) with ``SECTION.NAME=VALUE`` overrides, the dotted
+    names of its parameters and the values read as YAML (0.1, true, [1, 2]), validated as a
+    config file is (from_dict). ConfigError for an item without "=" or an unknown name."""
+    import yaml
+
+    flat = flatten(to_dict(config))
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or key not in flat:
+            raise ConfigError(f"{item!r}: expected NAME=VALUE with NAME a parameter of {type(config).__name__} "
+                              f"(e.g. {next(iter(flat), 'section.name')})")
+        flat[key] = yaml.safe_load(value)
+    return from_dict(type(config), unflatten(flat))
 
 
 def _read_mapping(path: str | Path) -> dict[str, Any]:

@@ -170,15 +170,16 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
     if isinstance(preset, str):
         preset = get_preset(preset)
     model = get_lidar_model(lidar or preset.lidar)
+    t0 = time.perf_counter()
+    scen = build_scenario(preset, seed)  # seconds, no ray casting: the names before any file is touched
+    chosen = list(range(len(scen.names)))
     if segments is not None:
-        wanted = list(dict.fromkeys(segments))  # the caller's order does not matter, duplicates neither
-        if not wanted:
-            raise InputError("segments: name at least one segment")
-        names = [f"seg_{i:02d}" for i in range(len(preset.segment_plan(seed)))]
-        unknown = sorted(set(wanted) - set(names))
-        if unknown:
-            raise InputError(f"segments {', '.join(unknown)} are not in preset {preset.name!r} "
-                             f"(seed {seed}): it has {names[0]}..{names[-1]}")
+        wanted = set(segments)
+        unknown = sorted(wanted - set(scen.names))
+        if unknown or not wanted:
+            raise InputError(f"segments {', '.join(unknown) or '(none)'} are not in preset {preset.name!r} "
+                             f"(seed {seed}): it has {scen.names[0]}..{scen.names[-1]}")
+        chosen = [i for i, name in enumerate(scen.names) if name in wanted]
     out = Path(out_dir)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -188,13 +189,10 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
         shutil.rmtree(out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "ground_truth").mkdir()
-    t0 = time.perf_counter()
-    scen = build_scenario(preset, seed)
     log.info("scenario %s seed %d: %d segments, %.1f km, %d objects (%.1fs)", preset.name, seed,
              len(scen.names), sum(t.length_m for t in scen.trajectories) / 1000, len(scen.world.objects),
              time.perf_counter() - t0)
     caster = RayCaster(scen.world, model)
-    chosen = [i for i, name in enumerate(scen.names) if segments is None or name in wanted]
     total = sum(len(scen.scan_times(i, model)) for i in chosen)
     bar = tqdm(total=total, unit="scan", desc=f"sim {preset.name}", disable=not progress)
     seg_entries = []
@@ -268,9 +266,10 @@ def generate_dataset(out_dir: str | Path, preset: SimPreset | str, seed: int, *,
             "plan": list(plan[i]),
         })
     bar.close()
+    written = {scen.names[i] for i in chosen}
     gt = {"preset": preset.name, "seed": int(seed), "lidar": model.name, "params": _params(preset, model, seed),
           "segments": seg_entries,
-          "overlaps": [o for o in scen.overlaps if {o["a"], o["b"]} <= {scen.names[i] for i in chosen}]}
+          "overlaps": [o for o in scen.overlaps if {o["a"], o["b"]} <= written]}
     (out / "ground_truth.json").write_text(json.dumps(gt, indent=1))
     log.info("wrote %s: %d scans in %.1fs", out, total, time.perf_counter() - t0)
     return load_ground_truth(out)
