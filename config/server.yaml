@@ -37,6 +37,9 @@
       min_edge_m: 10.0
       ransac_hypotheses: 400
       ransac_seed: 0
+      rigid_tolerance_m: 8.0
+      rigid_tolerance_per_m: 0.02
+      rigid_hypotheses: 400
       min_inliers: 4
       min_overlap_m: 20.0
       directions_in_parallel: true

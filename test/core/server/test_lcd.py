@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from automerge_core.server.lcd import (LcdConfig, OverlapHypothesis, PairMatcher, argmin_rows, edge_consistency,
-                                kmeans_1d, pairwise_distances, ransac_edge_consistency, sequence_costs)
+                                kmeans_1d, pairwise_distances, ransac_edge_consistency, rigid_consensus,
+                                sequence_costs)
 
 from automerge_core.testing.server_synth import scenario
 
@@ -160,6 +161,46 @@ def test_ransac_keeps_the_rigid_set_and_drops_outliers():
     assert C[0, 1] and C.diagonal().all()
     members = ransac_edge_consistency(P, Q, cfg)
     assert set(members.tolist()) == set(range(40)) - set(outliers.tolist())
+
+
+def _rot(yaw):
+    return np.array([[np.cos(yaw), -np.sin(yaw), 0], [np.sin(yaw), np.cos(yaw), 0], [0, 0, 1]])
+
+
+def test_rigid_consensus_drops_far_matches_whose_edge_lengths_agree():
+    """The city's failure: a short true overlap (20 matches over 95 m) and three matches of
+    a look-alike stretch 500 m away whose distances to the true ones agree within the edge
+    ratio (they sit 90 degrees around the overlap in b's frame). Edge consistency keeps
+    them (and the rough fit through all 23 would be tilted by tens of degrees); the rigid
+    consensus keeps exactly the true 20."""
+    rng = np.random.default_rng(4)
+    P = np.column_stack([np.arange(0, 100, 5.0), rng.normal(0, 0.5, 20), np.zeros(20)])
+    P_out = np.array([[50.0, 500.0, 0.0], [60.0, 520.0, 0.0], [40.0, 480.0, 0.0]])
+    centre = np.array([50.0, 0.0, 0.0])
+    T_yaw, t = _rot(0.7), np.array([300.0, -40.0, 2.0])
+    Q = P @ T_yaw.T + t + rng.normal(0, 1.0, (20, 3)) * [1, 1, 0]
+    Q_out = ((P_out - centre) @ _rot(np.pi / 2).T + centre) @ T_yaw.T + t
+    PP, QQ = np.vstack([P, P_out]), np.vstack([Q, Q_out])
+    cfg = LcdConfig()
+    assert set(range(20, 23)) <= set(ransac_edge_consistency(PP, QQ, cfg).tolist())
+    np.testing.assert_array_equal(rigid_consensus(PP, QQ, cfg), np.arange(20))
+    assert len(rigid_consensus(PP, QQ, LcdConfig(rigid_hypotheses=0))) == 23  # step 6 off
+
+
+def test_rigid_consensus_keeps_a_long_drifting_overlap_whole():
+    """A 1.2 km overlap whose b side drifts (0.6 degrees of yaw and 3 m lateral from end
+    to end, more than the agent's measured 0.4 degrees and 2.8 m at 1.6 km) and whose
+    matches sit a keyframe off along the road or a lane over: no match is dropped."""
+    rng = np.random.default_rng(9)
+    n = 240
+    x = np.arange(n) * 5.0
+    P = np.column_stack([x, 30 * np.sin(x / 300), np.zeros(n)])
+    bend = np.radians(0.6) * x / x[-1]
+    Q = np.column_stack([P[:, 0] * np.cos(bend) - P[:, 1] * np.sin(bend),
+                         P[:, 0] * np.sin(bend) + P[:, 1] * np.cos(bend) + 3.0 * x / x[-1], np.zeros(n)])
+    Q += rng.uniform(-5, 5, (n, 3)) * [1, 0, 0] + rng.uniform(-3.5, 3.5, (n, 3)) * [0, 1, 0]
+    Q = Q @ _rot(-2.0).T + [-800.0, 120.0, 0.0]
+    np.testing.assert_array_equal(rigid_consensus(P, Q, LcdConfig()), np.arange(n))
 
 
 def _unit_rows(rng, n, dim):

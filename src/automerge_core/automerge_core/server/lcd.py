@@ -27,7 +27,14 @@ Pipeline for one pair of segments (a, b):
    frame) and e_b = q_j - q_l (segment b's) satisfy
    ``||e_a|| >= beta ||e_b||`` and ``||e_b|| >= beta ||e_a||`` (or differ by
    less than ``edge_tolerance_m``, for short edges); a hypothesis is a pair of
-   consistent matches and its consensus the matches consistent with both.
+   consistent matches and its consensus the matches consistent with both;
+6. rigid consensus: of those, the largest set that one planar motion (yaw and
+   translation) of segment b's odometry frame into a's maps onto its matches, within
+   ``rigid_tolerance_m`` plus ``rigid_tolerance_per_m`` of the distance from where the
+   motion was fitted (odometry drift; :func:`rigid_consensus`). Edge lengths alone admit matches of another
+   stretch of a look-alike grid whose distances to the true ones happen to agree
+   within the ratio ``beta``; on the simulated city a fifth of such outliers tilted the
+   rough fit by 10-150 degrees, and its sub-maps then never registered.
 
 The result is an :class:`OverlapHypothesis` per direction whose consensus is
 large and long enough; geometry (registration) verifies it later.
@@ -45,7 +52,8 @@ import numpy as np
 from automerge_core.errors import ConfigError
 
 __all__ = ["LcdConfig", "OverlapHypothesis", "PairMatcher", "sequence_costs", "kmeans_1d",
-           "edge_consistency", "pairwise_distances", "ransac_edge_consistency", "argmin_rows", "DIRECTIONS"]
+           "edge_consistency", "pairwise_distances", "ransac_edge_consistency", "rigid_consensus",
+           "argmin_rows", "DIRECTIONS"]
 
 log = logging.getLogger(__name__)
 
@@ -98,6 +106,18 @@ class LcdConfig:
         apart (in both segments).
     ransac_hypotheses: number of sampled hypotheses (all pairs when fewer).
     ransac_seed: seed of the hypothesis sampler (deterministic results).
+    rigid_tolerance_m: step 6: a match is in the rigid consensus when the planar motion
+        puts its keyframe of b within this distance [m] of its keyframe of a (in xy).
+        Covers the lane offset of opposite directions (3-4 m) and a match a keyframe or
+        so along the road (5 m spacing); the outliers it removes sit tens to hundreds of
+        metres off.
+    rigid_tolerance_per_m: ... plus this fraction of the match's distance [m] from the
+        two matches the motion was fitted on: odometry drift bends a long overlap away
+        from any one rigid motion (the agent's measured drift: 0.4 deg of yaw and 2.8 m
+        lateral at 1.6 km, about 0.01 m per m).
+    rigid_hypotheses: motions sampled for step 6 (each from two matches at least
+        ``min_edge_m`` apart; all pairs when fewer), the best five refined on their
+        consensus by least squares (:func:`rigid_consensus`); 0 turns step 6 off.
     min_inliers: keyframe matches needed to accept an overlap.
     min_overlap_m: path length the consensus must span in both segments.
     directions_in_parallel: the two directions' sequence costs of each block of
@@ -121,6 +141,9 @@ class LcdConfig:
     min_edge_m: float = 10.0
     ransac_hypotheses: int = 400
     ransac_seed: int = 0
+    rigid_tolerance_m: float = 8.0
+    rigid_tolerance_per_m: float = 0.02
+    rigid_hypotheses: int = 400
     min_inliers: int = 4
     min_overlap_m: float = 20.0
     directions_in_parallel: bool = True
@@ -132,6 +155,9 @@ class LcdConfig:
             raise ConfigError("lcd.edge_beta must be in (0, 1]")
         if self.num_zones < 1 or self.min_inliers < 2:
             raise ConfigError("lcd.num_zones >= 1 and lcd.min_inliers >= 2 required")
+        if self.rigid_tolerance_m <= 0 or self.rigid_tolerance_per_m < 0 or self.rigid_hypotheses < 0:
+            raise ConfigError("lcd.rigid_tolerance_m > 0, lcd.rigid_tolerance_per_m >= 0 and "
+                              "lcd.rigid_hypotheses >= 0 required")
 
 
 @dataclass
@@ -317,6 +343,87 @@ def ransac_edge_consistency(P: np.ndarray, Q: np.ndarray, config: LcdConfig) -> 
         keep = frac > np.min(frac)
         members = members[keep]
     return members
+
+
+def _planar_fit(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(R (2, 2), t (2,)) of the least-squares planar motion with P ~ R Q + t (xy rows)."""
+    w = np.ones(len(P)) if w is None else w
+    pm, qm = (w @ P) / w.sum(), (w @ Q) / w.sum()
+    Pc, Qc = P - pm, Q - qm
+    # the yaw that maximizes sum w <R q, p>: atan2 of the summed cross and dot products
+    cross = w @ (Qc[:, 0] * Pc[:, 1] - Qc[:, 1] * Pc[:, 0])
+    dot = w @ np.einsum("ij,ij->i", Qc, Pc)
+    c, s = np.cos(np.arctan2(cross, dot)), np.sin(np.arctan2(cross, dot))
+    R = np.array([[c, -s], [s, c]])
+    return R, pm - R @ qm
+
+
+def rigid_consensus(P: np.ndarray, Q: np.ndarray, config: LcdConfig) -> np.ndarray:
+    """Indices (ascending) of the largest set of matches one planar motion explains.
+
+    P, Q: (M, 3) matched keyframe positions in segment a's / b's odometry frame (only x, y
+    are used: the odometry frames are gravity-aligned, as the rough fit assumes). Every
+    sampled motion is fitted on two matches at least ``min_edge_m`` apart (in both
+    segments) and holds exactly at them; a match is its inlier when ``R q + t`` lands
+    within ``rigid_tolerance_m + rigid_tolerance_per_m * d`` of ``p``, d being the
+    distance of ``q`` from the nearer of the two. The five motions with the most inliers
+    are each refitted on their inliers by least squares (d then counted from the inliers'
+    centroid) until the inliers stop changing, and the largest refitted set is the
+    answer: a sample that holds at one outlier keeps it only if a least-squares fit
+    through the others does too. Fewer than two matches, no pair far enough apart, or
+    ``rigid_hypotheses`` 0: all matches.
+    """
+    M = len(P)
+    if M < 2 or config.rigid_hypotheses == 0:
+        return np.arange(M)
+    P2, Q2 = np.asarray(P, np.float64)[:, :2], np.asarray(Q, np.float64)[:, :2]
+
+    def explained(R: np.ndarray, t: np.ndarray, centre: np.ndarray) -> np.ndarray:
+        residual = np.linalg.norm(Q2 @ R.T + t - P2, axis=1)
+        return residual <= config.rigid_tolerance_m + config.rigid_tolerance_per_m * np.linalg.norm(Q2 - centre, axis=1)
+
+    if explained(*_planar_fit(P2, Q2), Q2.mean(axis=0)).all():  # one motion explains them all (most overlaps)
+        return np.arange(M)
+    dA, dB = pairwise_distances(P2), pairwise_distances(Q2)
+    s_idx, t_idx = np.nonzero(np.triu((dA >= config.min_edge_m) & (dB >= config.min_edge_m), 1))
+    if len(s_idx) == 0:
+        return np.arange(M)
+    if len(s_idx) > config.rigid_hypotheses:
+        rng = np.random.default_rng(config.ransac_seed)
+        pick = np.sort(rng.choice(len(s_idx), config.rigid_hypotheses, replace=False))
+        s_idx, t_idx = s_idx[pick], t_idx[pick]
+    ep, eq = P2[t_idx] - P2[s_idx], Q2[t_idx] - Q2[s_idx]  # (H, 2) the samples' edges
+    yaw = np.arctan2(eq[:, 0] * ep[:, 1] - eq[:, 1] * ep[:, 0], np.einsum("ij,ij->i", eq, ep))
+    c, s = np.cos(yaw), np.sin(yaw)
+    dq = Q2[None, :, :] - Q2[s_idx][:, None, :]  # (H, M, 2) from the sample's first match, in b's frame
+    mapped_x = c[:, None] * dq[..., 0] - s[:, None] * dq[..., 1] + P2[s_idx][:, None, 0]
+    mapped_y = s[:, None] * dq[..., 0] + c[:, None] * dq[..., 1] + P2[s_idx][:, None, 1]
+    residual = np.hypot(mapped_x - P2[None, :, 0], mapped_y - P2[None, :, 1])
+    pinned_m = np.minimum(dB[s_idx], dB[t_idx])  # (H, M) distance from the nearer sampled match
+    inliers = residual <= config.rigid_tolerance_m + config.rigid_tolerance_per_m * pinned_m
+
+    def refit(members: np.ndarray) -> np.ndarray:
+        for _ in range(10):
+            if len(members) < 2:
+                break
+            again = np.flatnonzero(explained(*_planar_fit(P2[members], Q2[members]), Q2[members].mean(axis=0)))
+            if np.array_equal(again, members):
+                break
+            members = again
+        return members
+
+    best = np.zeros(0, dtype=np.int64)
+    tried: set[bytes] = set()
+    for h in np.argsort(-inliers.sum(axis=1), kind="stable")[:5]:
+        if inliers[h].tobytes() in tried:  # samples along one stretch often share their inliers
+            continue
+        tried.add(inliers[h].tobytes())
+        members = refit(np.flatnonzero(inliers[h]))
+        if len(members) > len(best):
+            best = members
+            if len(best) == M:  # all of them: nothing can beat it
+                break
+    return best
 
 
 class _DirectionState:
@@ -508,6 +615,9 @@ class PairMatcher:
             order = np.lexsort((ia, cost))[: cfg.max_candidates]
             ia, ib, cost, zone = ia[order], ib[order], cost[order], zone[order]
         members = ransac_edge_consistency(pos_a[ia], pos_b[ib], cfg)
+        if len(members) < cfg.min_inliers:
+            return None
+        members = members[rigid_consensus(pos_a[ia[members]], pos_b[ib[members]], cfg)]
         if len(members) < cfg.min_inliers:
             return None
         order = np.lexsort((ib[members], ia[members]))
