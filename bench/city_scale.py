@@ -418,6 +418,22 @@ def _misalignment(res: dict[str, Any]) -> str:
             f"{len(med)} overlaps; {(med > 1).sum()} over 1 m, {(med > 3).sum()} over 3 m")
 
 
+def missed_by_verdict(res: dict[str, Any]) -> dict[str, int]:
+    """The missed overlaps (of 50 m or more) by the server's verdict on the pair: the first of
+    contradicted, rejected_registration, ambiguous among its records, else "no verdict" (no
+    hypothesis, or one left unverified and forgotten because both segments hold
+    max_verified_overlaps_per_segment heavier accepted overlaps)."""
+    statuses: dict[tuple[str, str], set[str]] = {}
+    for r in res.get("overlap_records", []):
+        statuses.setdefault((r["a"], r["b"]), set()).add(r["status"])
+    out: dict[str, int] = {}
+    for a, b in res["overlaps"]["missed"]:
+        got = statuses.get((a, b), set()) | statuses.get((b, a), set())
+        verdict = next((v for v in ("contradicted", "rejected_registration", "ambiguous") if v in got), "no verdict")
+        out[verdict] = out.get(verdict, 0) + 1
+    return out
+
+
 def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
     ov = res["overlaps"]
     multi = [c for c in res["clusters_ate"].values() if len(c["segments"]) > 1]
@@ -431,6 +447,8 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("overlap precision / recall (>= 50 m)",
          f"{ov['precision']:.3f} / {ov['recall']:.3f} of {res['true_overlaps_50m']} pairs "
          f"(false {len(ov['false_positives'])}, missed {len(ov['missed'])})"),
+        ("missed overlaps by the server's verdict", ", ".join(
+            f"{k} {v}" for k, v in sorted(missed_by_verdict(res).items())) or "none"),
         ("wrong merges: clusters joining unrelated segments", f"{res.get('clusters_joining_unrelated', '-')}"),
         ("wrong merges: segments placed > 3 m off in their cluster", f"{len(res['wrong_merges'])}" + (
             " ({:.1f} / {:.1f} / {:.1f} m min / median / max)".format(
