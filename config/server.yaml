@@ -41,7 +41,7 @@
       rigid_tolerance_per_m: 0.02
       rigid_hypotheses: 400
       min_inliers: 4
-      min_overlap_m: 20.0
+      min_overlap_m: 35.0
       directions_in_parallel: true
     registration:
       planar: true

@@ -119,7 +119,12 @@ class LcdConfig:
         ``min_edge_m`` apart; all pairs when fewer), the best five refined on their
         consensus by least squares (:func:`rigid_consensus`); 0 turns step 6 off.
     min_inliers: keyframe matches needed to accept an overlap.
-    min_overlap_m: path length the consensus must span in both segments.
+    min_overlap_m: path length [m] the rigid consensus must span in both segments: one
+        sequence window (sequence_length keyframes, 35 m at the agents' 5 m spacing). A
+        shorter consensus is about one window's evidence, which one look-alike block gives
+        as readily: on the look-alike city at 15 % dropout a false 20 m alignment of two
+        segments 465 m apart, all that step 6 left of a 360 m hypothesis, passed the
+        distinctiveness test and registration at 20 m (docs/results.md, City scale).
     directions_in_parallel: the two directions' sequence costs of each block of
         the difference matrix are computed in two threads (numpy releases the GIL
         in its loops, so a second core works beside the first, as BLAS does in the
@@ -145,7 +150,7 @@ class LcdConfig:
     rigid_tolerance_per_m: float = 0.02
     rigid_hypotheses: int = 400
     min_inliers: int = 4
-    min_overlap_m: float = 20.0
+    min_overlap_m: float = 35.0
     directions_in_parallel: bool = True
 
     def validate(self) -> None:
