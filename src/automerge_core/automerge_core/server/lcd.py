@@ -350,16 +350,13 @@ def ransac_edge_consistency(P: np.ndarray, Q: np.ndarray, config: LcdConfig) -> 
     return members
 
 
-def _planar_fit(P: np.ndarray, Q: np.ndarray, w: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+def _planar_fit(P: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R (2, 2), t (2,)) of the least-squares planar motion with P ~ R Q + t (xy rows)."""
-    w = np.ones(len(P)) if w is None else w
-    pm, qm = (w @ P) / w.sum(), (w @ Q) / w.sum()
+    pm, qm = P.mean(axis=0), Q.mean(axis=0)
     Pc, Qc = P - pm, Q - qm
-    # the yaw that maximizes sum w <R q, p>: atan2 of the summed cross and dot products
-    cross = w @ (Qc[:, 0] * Pc[:, 1] - Qc[:, 1] * Pc[:, 0])
-    dot = w @ np.einsum("ij,ij->i", Qc, Pc)
-    c, s = np.cos(np.arctan2(cross, dot)), np.sin(np.arctan2(cross, dot))
-    R = np.array([[c, -s], [s, c]])
+    # the yaw that maximizes sum <R q, p>: atan2 of the summed cross and dot products
+    yaw = np.arctan2(np.sum(Qc[:, 0] * Pc[:, 1] - Qc[:, 1] * Pc[:, 0]), np.sum(Qc * Pc))
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
     return R, pm - R @ qm
 
 
@@ -367,7 +364,9 @@ def rigid_consensus(P: np.ndarray, Q: np.ndarray, config: LcdConfig) -> np.ndarr
     """Indices (ascending) of the largest set of matches one planar motion explains.
 
     P, Q: (M, 3) matched keyframe positions in segment a's / b's odometry frame (only x, y
-    are used: the odometry frames are gravity-aligned, as the rough fit assumes). Every
+    are used: the odometry frames are gravity-aligned, as the rough fit assumes). When the
+    least-squares motion of all of them explains every one (d counted from their centroid;
+    most true overlaps), that is the answer at once. Otherwise every
     sampled motion is fitted on two matches at least ``min_edge_m`` apart (in both
     segments) and holds exactly at them; a match is its inlier when ``R q + t`` lands
     within ``rigid_tolerance_m + rigid_tolerance_per_m * d`` of ``p``, d being the
