@@ -105,3 +105,4 @@
     max_optimized_segments: 16
     matcher_idle_updates: 20
     reverify_growth: 0.25
+    registration_workers: 1

@@ -9,7 +9,7 @@ import numpy as np
 from automerge_core.geometry import make_T, rot_z
 from automerge_core.server.lcd import OverlapHypothesis
 from automerge_core.server.registration import RegistrationResult
-from automerge_core.server.verify import Candidate, Verification
+from automerge_core.server.verify import Candidate, Verification, verify_heaviest
 
 T = make_T(rot_z(0.4), np.array([3.0, -2.0, 0.1]))
 
@@ -88,3 +88,43 @@ def test_a_hypothesis_rough_fit_is_computed_once_and_is_the_fits_answer(monkeypa
         T, _ = rough_transform(A.T[h.idx_a], B.T[h.idx_b], h.direction, srv.config.registration)
         assert np.array_equal(c.T_rough, T) and not c.T_rough.flags.writeable
     srv.close()
+
+
+def _verify_all(hyps, cap, rejected=()):
+    """verify_heaviest on hypotheses given heaviest first, every one accepted but those
+    named: which were verified and which would be forgotten (all pairs settled)."""
+    weights = [float(len(hyps) - k) for k in range(len(hyps))]
+    verified = []
+
+    def verify(h):
+        verified.append((h.seg_a, h.seg_b))
+        ok = (h.seg_a, h.seg_b) not in rejected
+        return Candidate(h, T, Verification(T, 1.0 if ok else 0.0, 0.1, ok, "" if ok else "rejected"))
+
+    candidates, forget = verify_heaviest(hyps, weights, verify, lambda h: True, cap)
+    assert [(c.hypothesis.seg_a, c.hypothesis.seg_b) for c in candidates] == verified
+    return verified, [(hyps[k].seg_a, hyps[k].seg_b) for k in forget]
+
+
+def _hyp(a, b):
+    return OverlapHypothesis(a, b, "same", np.arange(3), np.arange(3), np.zeros(3), 60.0, 0.1, 3, np.zeros(3, int))
+
+
+def test_the_verify_cap_counts_the_segments_an_overlap_joins_not_only_the_overlaps():
+    """A street driven again and again gives a pair of segments several overlaps. With a cap
+    of 2, A's and B's two overlaps with each other fill their count; a third of the same pair
+    is left out (and forgotten, all pairs settled), but A's first overlap with C is
+    verified, since A is joined to one segment only. Once A and C are each joined to two
+    others, an overlap between them is left out too."""
+    hyps = [_hyp("A", "B"), _hyp("A", "B"), _hyp("A", "B"), _hyp("C", "D"), _hyp("C", "D"), _hyp("A", "C"),
+            _hyp("A", "E"), _hyp("C", "E"), _hyp("A", "C")]
+    verified, forgotten = _verify_all(hyps, cap=2)
+    # the third A-B overlap: both hold 2, A-B is joined; the last A-C: A joins B, C (and E),
+    # C joins D, A; C-E: C is full (D, A) but E holds nothing yet, so it is verified
+    assert verified == [("A", "B"), ("A", "B"), ("C", "D"), ("C", "D"), ("A", "C"), ("A", "E"), ("C", "E")]
+    assert forgotten == [("A", "B"), ("A", "C")]
+    # without the cap everything is verified; a rejected overlap fills nothing
+    assert len(_verify_all(hyps, cap=0)[0]) == len(hyps)
+    twice = hyps[:6] + [_hyp("A", "C")]  # accepted, the first A-C makes the second one's pair joined
+    assert _verify_all(twice, cap=2)[0].count(("A", "C")) == 1
+    assert _verify_all(twice, cap=2, rejected={("A", "C")})[0].count(("A", "C")) == 2

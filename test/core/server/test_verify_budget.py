@@ -5,6 +5,8 @@ next update, and once nothing is deferred its result is the one-shot merge's."""
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
+import time
 
 import numpy as np
 import pytest
@@ -34,7 +36,8 @@ def test_a_spent_budget_defers_registrations_and_the_settled_result_is_the_one_s
     reference = serve(one_shot, stream, lambda s, i: submaps[(s, i)])
     assert reference.verifications_deferred == 0 and len(reference.clusters) == 2  # A, B, C merged; D alone
 
-    live = MergeServer(ServerConfig())
+    inside = ServerConfig(registration_workers=0)  # registrations inside the updates
+    live = MergeServer(inside)
     for kf in stream:
         live.add_keyframe(kf)
     tested = live.update(1e-9)  # one distinctiveness test, the others deferred
@@ -60,11 +63,55 @@ def test_a_spent_budget_defers_registrations_and_the_settled_result_is_the_one_s
     for seg, T in reference.T_map_odom.items():
         np.testing.assert_allclose(settled.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
     # a live stream (scheduled updates with the budget) ends in the same merge
-    again = MergeServer(ServerConfig())
+    again = MergeServer(inside)
     streamed = serve(again, stream, lambda s, i: submaps[(s, i)], update_every=15, verify_budget_s=1e-9)
     assert _summary(streamed) == _summary(reference)
     for server in (one_shot, live, again):
         server.close()
+
+
+def _settle_in_background(live: MergeServer, submaps: dict, kill_worker: bool = False) -> list:
+    """Budgeted updates until nothing is deferred: their results (the registrations run in
+    worker processes meanwhile; ``kill_worker``: the pool's workers are killed first)."""
+    for seg, idx in live.update(1.0).needed_geometry:  # no geometry yet
+        live.add_geometry(seg, idx, submaps[(seg, idx)])
+    if kill_worker:
+        for child in multiprocessing.active_children():
+            child.kill()
+    results = [live.update(1.0)]
+    deadline = time.monotonic() + 120.0
+    while results[-1].verifications_deferred and time.monotonic() < deadline:
+        time.sleep(0.05)
+        results.append(live.update(1.0))
+    return results
+
+
+def test_registrations_off_the_update_path_end_in_the_one_shot_merge() -> None:
+    """With a registration worker, a budgeted update sends its registrations to the worker
+    and registers none itself; later updates collect the verdicts, and once nothing is
+    deferred the result is the one-shot merge's (the same overlaps, closures and poses). A
+    dead worker costs the server nothing: it logs, registers inside its updates from then
+    on, and ends in the same merge."""
+    segs = scenario()
+    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
+    stream = interleaved_stream(segs, seed=3)
+    reference = serve(MergeServer(ServerConfig(registration_workers=0)), stream, lambda s, i: submaps[(s, i)])
+    for kill in (False, True):
+        live = MergeServer(ServerConfig(registration_workers=1))
+        for kf in stream:
+            live.add_keyframe(dataclasses.replace(kf, submap=None))
+        results = _settle_in_background(live, submaps, kill_worker=kill)
+        first, settled = results[0], results[-1]
+        assert settled.verifications_deferred == 0, [r.verifications_deferred for r in results]
+        assert live.verifier.workers == (0 if kill else 1)
+        if not kill:
+            assert first.verifications_deferred >= 2  # all sent to the worker
+            assert len(first.clusters) > len(reference.clusters)  # the corrections went out before any verdict
+            assert all(r.timings_s["icp"] == 0.0 for r in results)  # not one registration inside an update
+        assert _summary(settled) == _summary(reference)
+        for seg, T in reference.T_map_odom.items():
+            np.testing.assert_allclose(settled.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
+        live.close()
 
 
 def test_a_budget_of_zero_is_no_limit_and_a_negative_one_is_refused() -> None:
@@ -105,18 +152,20 @@ def test_growing_overlaps_wait_for_growth_between_verifications_and_end_in_the_o
         np.testing.assert_allclose(streamed.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
 
 
-def test_a_live_server_that_updates_while_its_result_needs_it_settles_on_the_one_shot_merge() -> None:
+@pytest.mark.parametrize("workers", [0, 1])
+def test_a_live_server_that_updates_while_its_result_needs_it_settles_on_the_one_shot_merge(workers) -> None:
     """The server node's rule, without ROS: budgeted updates only, one more whenever the
     last one deferred work, waited for growth (MergeResult.needs_update) or geometry came
     in. Stopping as soon as nothing is deferred and no geometry is pending (the node's rule
     before) leaves the last growth of the overlaps unverified, a result that is not the
     one-shot merge's; with the rule, the live server's own updates settle on its overlaps
-    and closures, and a save (unbudgeted) on its poses."""
+    and closures, and a save (unbudgeted) on its poses. With a registration worker, the
+    updates that wait for its verdicts come on top (the node's timer runs them)."""
     segs = scenario()
     submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
     stream = interleaved_stream(segs, seed=5)
     reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
-    live = MergeServer(ServerConfig())
+    live = MergeServer(ServerConfig(registration_workers=workers))
 
     def answer() -> None:
         for seg, idx in live.needed_geometry():
@@ -130,8 +179,10 @@ def test_a_live_server_that_updates_while_its_result_needs_it_settles_on_the_one
     r = live.update(100.0)  # the robots stopped
     while r.verifications_deferred or live.needed_geometry():
         answer()
+        time.sleep(0.05 * workers)
         r = live.update(100.0)
-    assert r.verifications_waiting > 0 and _summary(r) != _summary(reference)  # where the node stopped before
+    if not workers:  # where the node stopped before
+        assert r.verifications_waiting > 0 and _summary(r) != _summary(reference)
     for _ in range(20):
         if not (r.needs_update or live.needed_geometry()):
             break

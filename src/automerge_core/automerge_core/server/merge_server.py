@@ -115,7 +115,11 @@ class ServerConfig:
         the heaviest down; one whose two segments both already hold this many
         accepted, heavier overlaps is left unverified and out of the result (counted
         in its stats as overlaps_unverified), since neither could take it into the
-        graph (>= 0; 0: verify all). Every segment's heaviest accepted overlaps are
+        graph, unless its pair holds no accepted one yet and one of the two is
+        joined to fewer than this many other segments (>= 0; 0: verify all). Two
+        segments that share a street several times hold several overlaps, and
+        counting overlaps alone left 17 of the city's 253 overlapping pairs
+        unverified (verify.verify_heaviest; docs/results.md, City scale). Every segment's heaviest accepted overlaps are
         thus always verified, and the set verified is a function of the hypotheses
         alone (not of when updates ran). Where every pass of a street overlaps every
         earlier one, verifying them all costs three ICPs per pass pair, the square of
@@ -153,6 +157,14 @@ class ServerConfig:
         budget verifies every hypothesis as it is, so the final result is the one-shot
         merge's. At 0.25 an overlap that grows from 10 to 400 matches is verified about 17
         times instead of at each of hundreds of updates.
+    registration_workers: processes that run a budgeted (live) update's sub-map
+        registrations off its path (>= 0; 0: inside the update, within its budget). The
+        update hands each registration it needs to a worker and lets the overlap stand as
+        last verified (or unverified) until a later update collects the verdict, the same
+        one the update would have computed (automerge_core.server.background): on the
+        city at a live rate, registration was about 1 s of every update. An unbudgeted
+        update (offline, a save, the final result) registers in its own process, and
+        waits for the jobs still under way.
     """
 
     lcd: LcdConfig = field(default_factory=LcdConfig)
@@ -173,6 +185,7 @@ class ServerConfig:
     max_optimized_segments: int = 16
     matcher_idle_updates: int = 20
     reverify_growth: float = 0.25
+    registration_workers: int = 1
 
     def validate(self) -> None:
         for part in (self.lcd, self.registration, self.distinct, self.clustering, self.backend, self.auth):
@@ -194,6 +207,8 @@ class ServerConfig:
             raise ConfigError("max_verified_overlaps_per_segment >= 0 required (0: verify all)")
         if self.max_optimized_segments < 1:
             raise ConfigError("max_optimized_segments >= 1 required")
+        if self.registration_workers < 0:
+            raise ConfigError("registration_workers >= 0 required (0: register inside the updates)")
         if self.matcher_idle_updates < 1:
             raise ConfigError("matcher_idle_updates >= 1 required")
         if self.reverify_growth < 0:
@@ -238,7 +253,7 @@ class MergeServer:
         self._hypotheses: dict[tuple[str, str], list[OverlapHypothesis]] = {}
         cfg = self.config
         self.verifier = Verifier(self.store, self._segments, cfg.registration, cfg.store.keep_geometry,
-                                 cfg.distinct)
+                                 cfg.distinct, cfg.registration_workers)
         self.graphs = ClusterGraphs(self.store, self._segments, cfg.backend, cfg.clustering,
                                     max_factors_per_overlap=cfg.max_factors_per_overlap,
                                     max_graph_overlaps_per_segment=cfg.max_graph_overlaps_per_segment,
@@ -614,5 +629,7 @@ class MergeServer:
                            stats, self.needed_geometry(), [c.hypothesis for c in candidates], links)
 
     def close(self) -> None:
-        """Close the store (the server object is unusable afterwards)."""
+        """Close the store and cancel the registrations not started yet (the server object is
+        unusable afterwards)."""
+        self.verifier.close()
         self.store.close()

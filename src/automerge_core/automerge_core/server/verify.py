@@ -21,11 +21,13 @@ import hashlib
 import logging
 import time
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future
 from dataclasses import dataclass, replace
 
 import numpy as np
 
 from automerge_core.errors import InputError
+from automerge_core.server import background
 from automerge_core.server.distinct import DistinctConfig, Distinctiveness, distinctiveness
 from automerge_core.server.lcd import OverlapHypothesis
 from automerge_core.server.registration import (RegistrationConfig, RegistrationResult, icp_point_to_plane,
@@ -153,8 +155,13 @@ class Verifier:
     :meth:`start` still need."""
 
     def __init__(self, store: KeyframeStore, segments: dict[str, SegmentArrays], config: RegistrationConfig,
-                 keep_geometry: bool, distinct: DistinctConfig | None = None):
+                 keep_geometry: bool, distinct: DistinctConfig | None = None, workers: int = 0):
         self.store, self.segments, self.config, self.keep_geometry = store, segments, config, keep_geometry
+        # worker processes that register sub-maps for a budgeted update (0: inside the
+        # update, within its budget; automerge_core.server.background), and the jobs sent to
+        # them: overlap key -> (future, hypothesis, the sub-maps it registers)
+        self.workers = int(workers)
+        self._jobs: dict[str, tuple[Future, OverlapHypothesis, list[tuple[str, int]]]] = {}
         self.distinct_config = distinct or DistinctConfig()
         # ambiguous hypotheses (release_key) that a loop through other overlaps confirmed in
         # this update (MergeServer sets them between its two verification passes)
@@ -208,6 +215,8 @@ class Verifier:
         self.budget_s, self.icp_s, self.distinct_s, self.deferred = float(budget_s), 0.0, 0.0, 0
         self.reverify_growth = float(reverify_growth) if budget_s > 0 else 0.0
         self.growing, self.waiting = set(growing or ()), 0
+        for key in [k for k, (future, _, _) in self._jobs.items() if future.done()]:
+            self._collect(key)
 
     @property
     def spent_s(self) -> float:
@@ -237,6 +246,12 @@ class Verifier:
         self.needed = {}
         self._distinct_before, self._distinct_now = self._distinct_now, {}
         self._rough_before, self._rough_now = self._rough_now, {}
+
+    def close(self) -> None:
+        """Cancel the registrations sent to workers and not started yet."""
+        for future, _, _ in self._jobs.values():
+            future.cancel()
+        self._jobs.clear()
 
     def needed_geometry(self) -> list[tuple[str, int]]:
         """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for, the most
@@ -335,6 +350,8 @@ class Verifier:
         pairs = verify_pairs_of(h.idx_a, h.idx_b, rcfg.num_verify_pairs)
         key = _overlap_key(h, pairs)
         cached = self.store.get_registration(key)
+        if cached is None and key in self._jobs and (self.budget_s <= 0 or self._jobs[key][0].done()):
+            cached = self._collect(key)  # without a budget, wait for the worker's answer
         if cached is not None:
             return self._verdict(h, T_rough, Verification.from_dict(cached))
         wanted = [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
@@ -347,6 +364,10 @@ class Verifier:
         stand_in = self._deferred(h, T_rough) if usable else None
         if stand_in is not None:
             return stand_in
+        if usable and self.workers > 0 and self.budget_s > 0:
+            sent = self._in_background(h, T_rough, key, usable, wanted)
+            if sent is not None:
+                return sent
         t0 = time.perf_counter()
         if not usable:
             res = RegistrationResult(T_rough, T_rough, 0.0, float("inf"), False,
@@ -364,6 +385,61 @@ class Verifier:
             self.store.drop_geometry(wanted)
         log.debug("registration %s: %s", key, verification)
         return self._verdict(h, T_rough, verification)
+
+    def _in_background(self, h: OverlapHypothesis, T_rough: np.ndarray, key: str, usable: list[tuple[int, int]],
+                       wanted: list[tuple[str, int]]) -> Candidate | None:
+        """Send the registration to a worker (if not sent yet and one is free) and stand as
+        the overlap last verified, or unverified, until a later update collects the verdict
+        (counted as deferred); None when the pool is broken (this server then registers
+        inside its updates). One job waits behind those running, and only one that could
+        join two maps (no stand-in) takes it, so the growth of accepted overlaps, which
+        recurs at every update, cannot hold back a new join."""
+        interim = self._interim(h)
+        if key not in self._jobs:
+            running = sum(1 for future, _, _ in self._jobs.values() if not future.done())
+            if running < self.workers + (interim is None):
+                A, B = self.segments[h.seg_a], self.segments[h.seg_b]
+                job = background.RegistrationJob(
+                    T_rough, usable, A.T[: A.n], B.T[: B.n],
+                    {i: self._stored_submap(h.seg_a, i) for i, _ in usable},
+                    {j: self._stored_submap(h.seg_b, j) for _, j in usable},
+                    B.T[h.idx_b, :3, 3].mean(0), self.config)
+                try:
+                    future = background.submit(job, self.workers)
+                except Exception as exc:  # noqa: BLE001 - BrokenProcessPool, or no process could start
+                    self._give_up_workers(exc)
+                    return None
+                self._jobs[key] = (future, h, wanted)
+                self._verified_matches[(h.seg_a, h.seg_b, h.direction)] = len(h.idx_a)
+        self.deferred += 1
+        return interim or Candidate(h, T_rough, None)
+
+    def _give_up_workers(self, exc: Exception) -> None:
+        if not self.workers:
+            return  # said already
+        log.error("registration worker failed (%s: %s); registering inside the updates from now on",
+                  type(exc).__name__, exc)
+        background.discard_broken(self.workers)
+        self.workers = 0
+
+    def _collect(self, key: str) -> dict | None:
+        """A worker's verdict into the store, as the update would have stored its own (None
+        when the worker failed: this server then registers inside its updates)."""
+        future, h, wanted = self._jobs.pop(key)
+        try:
+            out: background.JobResult = future.result()
+        except Exception as exc:  # noqa: BLE001 - a dead worker must not take the server with it
+            self._give_up_workers(exc)
+            return None
+        for ia, ib, T_init, reseeded, T, fitness, rmse in out.pair_icps:
+            self.store.put_registration(_pair_key(h.seg_a, ia, h.seg_b, ib, T_init, reseeded),
+                                        _pair_hit(T, fitness, rmse))
+        verification = Verification.of(out.result).to_dict()
+        self.store.put_registration(key, verification)
+        if not self.keep_geometry:
+            self.store.drop_geometry(wanted)
+        log.debug("registration %s (worker): %s", key, verification)
+        return verification
 
     def _verdict(self, h: OverlapHypothesis, T_rough: np.ndarray, verification: Verification) -> Candidate:
         if verification.accepted:  # this overlap's stand-in once it grows (stored: a restart keeps it)
@@ -393,6 +469,12 @@ class Verifier:
             f"interim: as verified over {len(old.idx_a)} matches; the grown overlap's "
             f"{len(h.idx_a)} wait for sub-maps"))
 
+    def _stored_submap(self, seg: str, idx: int) -> np.ndarray:
+        points = self.store.get_geometry(seg, idx)
+        if points is None:  # verify() registers only pairs with stored geometry
+            raise InputError(f"{seg}#{idx}: sub-map geometry not in the store")
+        return points
+
     def _register_pair(self, seg_a: str, ia: int, seg_b: str, ib: int,
                        T_init: np.ndarray, reseeded: bool = False) -> tuple[np.ndarray, float, float]:
         """ICP of two keyframes' sub-maps, cached per keyframe pair, try and start (in the
@@ -400,18 +482,25 @@ class Verifier:
         passes). The start is in the key because ICP's answer depends on it (within its
         convergence): a live server first registers a pair for a smaller overlap, from that
         overlap's rough fit, and its settled result must still be the one-shot merge's."""
-        start = hashlib.blake2b(np.ascontiguousarray(T_init, dtype=np.float64).tobytes(), digest_size=8)
-        key = f"pair|{seg_a}|{ia}|{seg_b}|{ib}" + ("|reseeded" if reseeded else "") + f"|{start.hexdigest()}"
+        key = _pair_key(seg_a, ia, seg_b, ib, T_init, reseeded)
         hit = self.store.get_registration(key)
         if hit is None:
-            source, target = self.store.get_geometry(seg_b, ib), self.store.get_geometry(seg_a, ia)
-            if source is None or target is None:  # verify() registers only pairs with stored geometry
-                raise InputError(f"{key}: sub-map geometry not in the store")
-            T, fit, rmse = icp_point_to_plane(source, target, T_init, self.config)
-            hit = {"T": T.tolist(), "fitness": fit, "rmse_m": rmse if np.isfinite(rmse) else None}
+            source, target = self._stored_submap(seg_b, ib), self._stored_submap(seg_a, ia)
+            hit = _pair_hit(*icp_point_to_plane(source, target, T_init, self.config))
             self.store.put_registration(key, hit)
         rmse = float("inf") if hit["rmse_m"] is None else float(hit["rmse_m"])
         return np.asarray(hit["T"]), float(hit["fitness"]), rmse
+
+
+def _pair_key(seg_a: str, ia: int, seg_b: str, ib: int, T_init: np.ndarray, reseeded: bool) -> str:
+    """The store key of one pair ICP: the two keyframes, the try and the start."""
+    start = hashlib.blake2b(np.ascontiguousarray(T_init, dtype=np.float64).tobytes(), digest_size=8)
+    return f"pair|{seg_a}|{ia}|{seg_b}|{ib}" + ("|reseeded" if reseeded else "") + f"|{start.hexdigest()}"
+
+
+def _pair_hit(T: np.ndarray, fitness: float, rmse: float) -> dict:
+    """A pair ICP's answer as the store holds it (rmse None when not finite)."""
+    return {"T": T.tolist(), "fitness": fitness, "rmse_m": rmse if np.isfinite(rmse) else None}
 
 
 def _matches_digest(h: OverlapHypothesis) -> bytes:
@@ -438,26 +527,42 @@ def verify_heaviest(hyps: list[OverlapHypothesis], weights: list[float],
 
     weights: each hypothesis's overlap weight; settled: whether its pair is settled (no
     segment of it grew); cap: max_verified_overlaps_per_segment (0: verify all). A
-    hypothesis whose two segments both hold ``cap`` heavier accepted ones is left out;
-    it is forgotten when its pair is settled and both segments hold that many heavier
-    accepted ones of settled pairs, which only more keyframes of those segments could
-    change, and those match the pair afresh.
+    hypothesis is left out when its two segments both hold ``cap`` heavier accepted ones
+    and, unless its pair already holds one of those, both are joined to ``cap`` other
+    segments by them: a segment's first overlap with a new segment is evidence of another
+    drift (and, between clusters, a join) that more overlaps with its partners so far are
+    not, and where one street is driven again and again (a pair holding several
+    overlaps, one per pass of a loop) counting overlaps alone would stop at a few
+    partners. Each segment still verifies at most about twice ``cap`` overlaps of its own
+    choosing. A hypothesis left out is forgotten when its pair is settled and the same
+    holds of the settled pairs' accepted ones, which only more keyframes of those
+    segments could change, and those match the pair afresh.
     """
     out: list[Candidate | None] = [None] * len(hyps)
     held: dict[str, int] = {}  # accepted overlaps per segment so far, heaviest first
-    held_settled: dict[str, int] = {}  # of them, those of settled pairs
+    partners: dict[str, set[str]] = {}  # the segments they join each one to
+    held_settled: dict[str, int] = {}  # the same, of settled pairs only
+    partners_settled: dict[str, set[str]] = {}
+
+    def full(h: OverlapHypothesis, n: dict[str, int], joined: dict[str, set[str]]) -> bool:
+        if n.get(h.seg_a, 0) < cap or n.get(h.seg_b, 0) < cap:
+            return False
+        mine_a, mine_b = joined.get(h.seg_a, set()), joined.get(h.seg_b, set())
+        return h.seg_b in mine_a or (len(mine_a) >= cap and len(mine_b) >= cap)
+
     forget: list[int] = []
     for k in sorted(range(len(hyps)), key=lambda k: (-weights[k], k)):
         h = hyps[k]
         is_settled = settled(h)
-        if cap and held.get(h.seg_a, 0) >= cap and held.get(h.seg_b, 0) >= cap:
-            if is_settled and held_settled.get(h.seg_a, 0) >= cap and held_settled.get(h.seg_b, 0) >= cap:
+        if cap and full(h, held, partners):
+            if is_settled and full(h, held_settled, partners_settled):
                 forget.append(k)
             continue
         out[k] = candidate = verify(h)
         if candidate.accepted:
-            for seg in (h.seg_a, h.seg_b):
-                held[seg] = held.get(seg, 0) + 1
-                if is_settled:
-                    held_settled[seg] = held_settled.get(seg, 0) + 1
+            tallies = [(held, partners)] + ([(held_settled, partners_settled)] if is_settled else [])
+            for n, joined in tallies:
+                for seg, other in ((h.seg_a, h.seg_b), (h.seg_b, h.seg_a)):
+                    n[seg] = n.get(seg, 0) + 1
+                    joined.setdefault(seg, set()).add(other)
     return [c for c in out if c is not None], forget
