@@ -264,6 +264,40 @@ def test_a_live_update_keeps_a_contradicted_overlap_out_of_the_graphs(offline, m
     assert any(wrong_in(c) for c in seen) and status(once) == status(first)
 
 
+def test_a_live_update_keeps_a_held_out_segment_out_of_the_graphs(offline, monkeypatch):
+    """With ambiguity_ratio 0.9, the wrong weakest overlap A-B, once contradicted, weighs
+    more than 0.9 of A's live one (A-C), so A is held out (all its overlaps dropped). Live
+    (budgeted) updates keep A's overlaps out of every pose graph instead of putting A back
+    into its cluster and holding it out again, which rebuilt the cluster's graph at every
+    update (the city past 17,000 keyframes); an unbudgeted update judges afresh and agrees."""
+    segs, _ = offline
+    _corrupt_registration(monkeypatch, ("A", "B"))
+    seen = _spy_on_graphs(monkeypatch)
+    srv = MergeServer(ServerConfig(ambiguity_ratio=0.9))
+    for kf in _all_keyframes(segs):
+        srv.add_keyframe(kf)
+    first = srv.update()
+
+    def status(r):
+        return {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
+
+    def with_A(closures) -> bool:
+        return any("A" in (f.seg_a, f.seg_b) for f in closures)
+
+    assert status(first) == {("A", "B"): "contradicted", ("A", "C"): "contradicted", ("B", "C"): "accepted"}
+    assert first.clusters == [["A"], ["B", "C"], ["D"]] and any(with_A(c) for c in seen)
+    rebuilt = srv.backend.rebuilds.copy()
+    for _ in range(2):
+        seen.clear()
+        r = srv.update(verify_budget_s=60.0)
+        assert seen and not any(with_A(c) for c in seen)
+        assert status(r) == status(first) and r.clusters == first.clusters
+    assert set(srv.backend.rebuilds - rebuilt) <= {"incremental"}  # nothing rebuilt: every solve a step
+    seen.clear()
+    once = srv.update()
+    assert any(with_A(c) for c in seen) and status(once) == status(first) and once.clusters == first.clusters
+
+
 def _with_a_second_cluster(segs) -> dict:
     """The scenario plus E, which follows D (2 m beside it): clusters A-B-C and D-E."""
     T = segs["D"].T_world_kf

@@ -403,6 +403,9 @@ class PoseGraphBackend:
             reason = "ungauged"
         incremental = reason is None
         self.rebuilds[reason or "incremental"] += 1
+        if reason is not None and st is not None:
+            log.debug("cluster %s rebuilt (%s): %d segments, %s left, %s joined", anchor, reason, len(odom),
+                      sorted(set(st.slots) - set(odom)), sorted(set(odom) - set(st.slots)))
         t_start = time.perf_counter()
         odom_noise, base_noise, prior_noise, robust = self._noises()
         closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)

@@ -12,12 +12,14 @@ Each round takes the accepted overlaps not contradicted so far (the live ones):
 So a merge made on weak early evidence is undone when later overlaps contradict it.
 
 A live update starts from the previous update's contradictions (``probation``: those its
-graphs disagreed with, unchanged since): they stay out of the graphs and are judged by the
-poses the graphs settle on without them; one that now agrees within the tolerance is
-restored and the round repeats. The one-shot merge (an unbudgeted update) starts from
-none. Without it, every live update put the same wrong overlaps into the graphs, found
-them contradicted and took them out again: two iSAM2 steps of a second or more each on a
-city-scale cluster.
+graphs disagreed with, unchanged since, and ``held``: the overlaps of the segments it held
+out): they stay out of the graphs and are judged by the poses the graphs settle on without
+them; one that now agrees within the tolerance is restored and the round repeats. The
+one-shot merge (an unbudgeted update) starts from none. Without it, every live update put
+the same wrong overlaps into the graphs, found them contradicted and took them out again:
+two iSAM2 steps of a second or more each on a city-scale cluster. Held-out segments were
+put back and held out again at every update past 17,000 keyframes of the city, each time
+a rebuild of their cluster (docs/results.md, City scale).
 
 Segment links (the pieces of one recording, automerge_core.server.graph.LinkEdge) tie
 their segments into one node of the clustering and enter the graphs as weak
@@ -28,6 +30,7 @@ cannot join like this), and the round repeats without it.
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 
@@ -36,6 +39,8 @@ from automerge_core.server.graph import GraphSolution, LinkEdge
 from automerge_core.server.verify import Candidate
 
 __all__ = ["Consensus", "consistency_rounds"]
+
+log = logging.getLogger(__name__)
 
 # (clusters, live candidates, candidates, live links, judged=candidates judged by the poses only)
 Solve = Callable[..., GraphSolution]
@@ -48,7 +53,9 @@ class Consensus:
     clusters: lists of segment ids, as spectral_clusters orders them; cluster_of:
     segment -> index into clusters; weights: (a, b) -> summed weight of the live
     overlaps of the pair; solution: the last round's pose graphs; accepted: the
-    candidates whose registration passed; contradicted: index -> why it was dropped.
+    candidates whose registration passed; contradicted: index -> why it was dropped;
+    by_residual: those of them the graphs disagreed with; held: those dropped because
+    their segment was held out (the next live update's probation).
     """
 
     clusters: list[list[str]]
@@ -59,43 +66,54 @@ class Consensus:
     contradicted: dict[int, str]
     links_contradicted: dict[int, str] = field(default_factory=dict)
     by_residual: list[int] = field(default_factory=list)
+    held: list[int] = field(default_factory=list)
 
 
 def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solve, clustering: ClusteringConfig,
                        *, tolerance_m: float, max_rounds: int, ambiguity_ratio: float,
-                       links: list[LinkEdge] | None = None, probation: Collection[int] = ()) -> Consensus:
+                       links: list[LinkEdge] | None = None, probation: Collection[int] = (),
+                       held: Collection[int] = ()) -> Consensus:
     """Up to ``max_rounds`` drop-and-recluster rounds (plus the final solve) over the
-    candidates; ``probation``: accepted candidates that start contradicted (a live update's,
-    see the module docstring)."""
+    candidates; ``probation``, ``held``: accepted candidates that start contradicted, and
+    held out (a live update's, see the module docstring)."""
     accepted = [k for k, c in enumerate(candidates) if c.accepted]
     on_probation = sorted(set(probation) & set(accepted))
+    on_hold = sorted((set(held) & set(accepted)) - set(on_probation))
     contradicted: dict[int, str] = {k: "contradicted by its cluster (as in the previous update)"
                                     for k in on_probation}
+    contradicted.update({k: "ambiguous: its segment's overlaps placed it inconsistently (in the previous update)"
+                         for k in on_hold})
     links_contradicted: dict[int, str] = {}
     by_residual: list[int] = list(on_probation)  # the contradicted ones the optimized graphs disagree with
+    held_out_k: list[int] = list(on_hold)  # those of the segments held out
     for round_ in range(max_rounds + 1):
         live = [k for k in accepted if k not in contradicted]
         live_links = {j: ln for j, ln in enumerate(links or []) if j not in links_contradicted}
         weights = _pair_weights(candidates, live, clustering)
         clusters = spectral_clusters(segs, weights, clustering, [(ln.seg_a, ln.seg_b) for ln in live_links.values()])
-        judged = [k for k in on_probation if k in contradicted]
+        judged = [k for k in on_probation + on_hold if k in contradicted]
         solution = solve(clusters, live, candidates, live_links, judged=judged)
         weakest = _weakest_disagreeing(candidates, live, clusters, solution.residuals_m, tolerance_m, clustering)
         if round_ == max_rounds:
             break
         agree = [k for k in judged if solution.residuals_m.get(k, float("inf")) <= tolerance_m]
         if agree:  # the graphs settled where these fit after all: back in, and again
+            log.debug("round %d: restored %s", round_, [_name(candidates[k]) for k in agree])
             for k in agree:
                 del contradicted[k]
-                by_residual.remove(k)
+                (by_residual if k in by_residual else held_out_k).remove(k)
             continue
         broken = {j: r for j, r in solution.link_residuals_m.items()
                   if r > max(tolerance_m, 3.0 * float(live_links[j].sigmas[3:].max()))}
         if broken:
+            log.debug("round %d: links contradicted %s", round_,
+                      [f"{live_links[j].seg_a}-{live_links[j].seg_b}" for j in broken])
             for j, r in broken.items():
                 links_contradicted[j] = f"contradicted by its cluster (residual {r:.1f} m)"
             continue
         if weakest:
+            log.debug("round %d: contradicted %s", round_,
+                      [f"{_name(candidates[k])} ({-neg_r:.1f} m)" for _, neg_r, k in weakest.values()])
             for _, neg_r, k in weakest.values():
                 contradicted[k] = f"contradicted by its cluster (median residual {-neg_r:.1f} m)"
                 by_residual.append(k)
@@ -103,14 +121,21 @@ def consistency_rounds(segs: list[str], candidates: list[Candidate], solve: Solv
         held_out = _ambiguous(candidates, live, by_residual, ambiguity_ratio, clustering)
         if not held_out:
             break
+        log.debug("round %d: held out %s", round_, sorted(held_out))
         for k in live:
             h = candidates[k].hypothesis
             seg = h.seg_a if h.seg_a in held_out else h.seg_b if h.seg_b in held_out else None
             if seg is not None:
                 contradicted[k] = f"ambiguous: {seg}'s overlaps place it inconsistently"
+                held_out_k.append(k)
     cluster_of = {s: c for c, members in enumerate(clusters) for s in members}
     return Consensus(clusters, cluster_of, weights, solution, accepted, contradicted, links_contradicted,
-                     by_residual)
+                     by_residual, held_out_k)
+
+
+def _name(c: Candidate) -> str:
+    h = c.hypothesis
+    return f"{h.seg_a}-{h.seg_b} ({h.direction}, {len(h.idx_a)} matches)"
 
 
 def _weight(c: Candidate, clustering: ClusteringConfig) -> float:

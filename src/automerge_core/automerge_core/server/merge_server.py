@@ -267,6 +267,7 @@ class MergeServer:
         # the last update's candidates its graphs disagreed with (_candidate_key): a live
         # update's probation (automerge_core.server.consistency)
         self._probation: set[tuple] = set()
+        self._held: set[tuple] = set()  # and those it dropped with the segments it held out
         replayed = self.store.keyframes()
         for kf in replayed:
             self._admit(kf)
@@ -425,6 +426,7 @@ class MergeServer:
             collections.Counter(backend.rebuilds), backend.rebuild_s, backend.iterate_s
         self._revision += 1
         self.store.set_meta("revision", self._revision)
+        log.debug("update %d (budget %g s)", self._revision, verify_budget_s)
         segs = self._active()
         self._match_new_keyframes(segs)
         self.verifier.begin_update(verify_budget_s, self.config.reverify_growth, self._grew)
@@ -443,6 +445,7 @@ class MergeServer:
             consensus = self._consistency_rounds(segs, candidates, live)
             clock.lap("consistency")
         self._probation = {_candidate_key(candidates[k]) for k in consensus.by_residual}
+        self._held = {_candidate_key(candidates[k]) for k in consensus.held}
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
@@ -580,17 +583,21 @@ class MergeServer:
         """Step 3: weights, clusters, pose graphs and contradictions (automerge_core.server.consistency).
         ``live``: a budgeted update's, whose graphs drop closures incrementally and which
         starts from the previous update's contradictions (those of its candidates that are
-        unchanged: same pair, direction and registered transform) on probation."""
+        unchanged: same pair, direction and registered transform) on probation, and those
+        dropped with the segments it held out held out again."""
         cfg = self.config
         self._link_edges = self._links(segs)
         solve = functools.partial(self.graphs.solve, live_update=live)
-        probation = [k for k, c in enumerate(candidates) if c.accepted and _candidate_key(c) in self._probation] \
-            if live else []
+        probation, held = [], []
+        if live:
+            keys = {k: _candidate_key(c) for k, c in enumerate(candidates) if c.accepted}
+            probation = [k for k, key in keys.items() if key in self._probation]
+            held = [k for k, key in keys.items() if key in self._held]
         with self.graphs.rounds():  # candidates, links and keyframes stay as they are inside
             return consistency_rounds(segs, candidates, solve, cfg.clustering,
                                       tolerance_m=cfg.consistency_tolerance_m,
                                       max_rounds=cfg.max_consistency_rounds, ambiguity_ratio=cfg.ambiguity_ratio,
-                                      links=self._link_edges, probation=probation)
+                                      links=self._link_edges, probation=probation, held=held)
 
     def _settle_segments(self) -> None:
         """The keyframe counts of this update, against which the next tells what grew."""
