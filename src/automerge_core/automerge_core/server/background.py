@@ -10,13 +10,18 @@ have computed itself, and a settled result is still the one-shot merge's.
 Processes, not threads: the ICP's Python steps between its numpy and KD-tree calls hold the
 interpreter's lock against the update's own work (and a ROS node's callbacks). Spawned, not
 forked: a ROS node's process runs DDS threads, which a fork does not carry. One pool serves
-every server of a process (a job depends on nothing else), created at the first job.
+every server of a process (a job depends on nothing else), created at the first job. A
+worker ignores Ctrl-C (its server shuts it down) and exits when its server's process is
+gone: killed outright, a parent leaves its pool's workers waiting for jobs forever.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
+import signal
 import threading
+import time
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -70,6 +75,18 @@ def run_job(job: RegistrationJob) -> JobResult:
     return JobResult(result, icps)
 
 
+def _worker_start(parent_pid: int) -> None:
+    """In each worker, before its first job: no Ctrl-C, and a watch on the parent."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+    def watch() -> None:
+        while os.getppid() == parent_pid:
+            time.sleep(1.0)
+        os._exit(0)  # the server's process is gone (its pool cannot shut us down)
+
+    threading.Thread(target=watch, name="parent-watch", daemon=True).start()
+
+
 _pools: dict[int, ProcessPoolExecutor] = {}
 _lock = threading.Lock()
 
@@ -80,7 +97,8 @@ def submit(job: RegistrationJob, workers: int) -> Future:
     with _lock:
         pool = _pools.get(workers)
         if pool is None:
-            pool = _pools[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"))
+            pool = _pools[workers] = ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                                                         initializer=_worker_start, initargs=(os.getpid(),))
     return pool.submit(run_job, job)
 
 

@@ -18,8 +18,8 @@ them; one that now agrees within the tolerance is restored and the round repeats
 one-shot merge (an unbudgeted update) starts from none. Without it, every live update put
 the same wrong overlaps into the graphs, found them contradicted and took them out again:
 two iSAM2 steps of a second or more each on a city-scale cluster. Held-out segments were
-put back and held out again at every update past 17,000 keyframes of the city, each time
-a rebuild of their cluster (docs/results.md, City scale).
+put back and held out again at every update past 13,000-17,000 keyframes of the city, each
+time a rebuild of their cluster (docs/results.md, City scale).
 
 Segment links (the pieces of one recording, automerge_core.server.graph.LinkEdge) tie
 their segments into one node of the clustering and enter the graphs as weak

@@ -119,9 +119,9 @@ class ServerConfig:
         joined to fewer than this many other segments (>= 0; 0: verify all). Two
         segments that share a street several times hold several overlaps, and
         counting overlaps alone left 17 of the city's 253 overlapping pairs
-        unverified (verify.verify_heaviest; docs/results.md, City scale). Every segment's heaviest accepted overlaps are
-        thus always verified, and the set verified is a function of the hypotheses
-        alone (not of when updates ran). Where every pass of a street overlaps every
+        unverified (verify.verify_heaviest; docs/results.md, City scale). Every
+        segment's heaviest accepted overlaps are thus always verified, and the set
+        verified is a function of the hypotheses alone (not of when updates ran). Where every pass of a street overlaps every
         earlier one, verifying them all costs three ICPs per pass pair, the square of
         the passes (the update times of the hour-long soak, docs/results.md), and
         keeping them all (hypothesis, closure rows, ledger) the square of the passes
