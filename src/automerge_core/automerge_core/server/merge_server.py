@@ -121,14 +121,15 @@ class ServerConfig:
         counting overlaps alone left 17 of the city's 253 overlapping pairs
         unverified (verify.verify_heaviest; docs/results.md, City scale). Every
         segment's heaviest accepted overlaps are thus always verified, and the set
-        verified is a function of the hypotheses alone (not of when updates ran). Where every pass of a street overlaps every
-        earlier one, verifying them all costs three ICPs per pass pair, the square of
-        the passes (the update times of the hour-long soak, docs/results.md), and
-        keeping them all (hypothesis, closure rows, ledger) the square of the passes
-        in memory: an unverified hypothesis of a settled pair whose segments' heavier
-        overlaps are settled too is forgotten (more keyframes of either segment match
-        the pair afresh). Twice max_graph_overlaps_per_segment leaves the consistency
-        checks spare overlaps to compare against.
+        verified is a function of the hypotheses alone (not of when updates ran).
+        Where every pass of a street overlaps every earlier one, verifying them all
+        costs three ICPs per pass pair, the square of the passes (the update times of
+        the hour-long soak, docs/results.md), and keeping them all (hypothesis, closure
+        rows, ledger) the square of the passes in memory: an unverified hypothesis of a
+        settled pair whose segments' heavier overlaps are settled too is forgotten
+        (more keyframes of either segment match the pair afresh). Twice
+        max_graph_overlaps_per_segment leaves the consistency checks spare overlaps to
+        compare against.
     max_optimized_segments: segments a cluster's pose graph optimizes jointly (>= 1).
         Beyond this many, the oldest settled segments (no new keyframes since the
         previous update) are frozen at their optimized poses, until half this many
