@@ -43,6 +43,7 @@ import argparse
 import cProfile
 import io
 import json
+import multiprocessing
 import pstats
 import sys
 import time
@@ -61,10 +62,25 @@ def rss_mb() -> float:
     that also counts the file pages of this bench's memory-mapped keyframe cache, which
     every sub-map the server asks for pulls in (96 kB each; 880 MiB over the whole city,
     and a deployed server has no such cache)."""
-    for line in Path("/proc/self/status").read_text().splitlines():
+    return _rss_anon_mb("self")
+
+
+def _rss_anon_mb(pid: int | str) -> float:
+    try:
+        lines = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:  # the process is gone
+        return 0.0
+    for line in lines:
         if line.startswith("RssAnon:"):
             return int(line.split()[1]) / 1024
     return float("nan")
+
+
+def workers_rss_mb() -> float:
+    """Resident anonymous memory [MiB] of this process's live child processes: the server's
+    registration workers (server/background.py) while the merge runs, whose memory is the
+    server's too."""
+    return sum(_rss_anon_mb(p.pid) for p in multiprocessing.active_children() if p.pid is not None)
 
 
 # -- generation ---------------------------------------------------------------------------------------------
@@ -278,7 +294,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
             s = io.StringIO()
             pstats.Stats(prof, stream=s).sort_stats("cumulative").print_stats(25)
             profile = f"update() at {held} keyframes, {dt:.2f} s\n" + s.getvalue()
-        updates.append({"keyframes": held, "update_s": dt, "rss_mb": rss_mb(), "wall_s": time.perf_counter() - t_start,
+        updates.append({"keyframes": held, "update_s": dt, "rss_mb": rss_mb(), "workers_rss_mb": workers_rss_mb(),
+                        "wall_s": time.perf_counter() - t_start,
                         "sim_s": sim_s, "clusters": int(result.stats.get("clusters", 0)),
                         "deferred": int(result.verifications_deferred), "final": final,
                         **{f"t_{k}": round(float(v), 4) for k, v in result.timings_s.items()},
@@ -357,6 +374,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
     # (issue 23's memory target: 2 times or less, sub-maps on disk not counted)
     grown = [u for u in updates if u["keyframes"] >= 0.25 * held]
     growth = slope_per_1000([u["keyframes"] for u in grown], [u["rss_mb"] for u in grown])
+    growth_with_workers = slope_per_1000([u["keyframes"] for u in grown],
+                                         [u["rss_mb"] + u["workers_rss_mb"] for u in grown])
     own = array_bytes_per_keyframe(int(next(iter(data.segments.values())).descriptors.shape[1])) * 1000 / 1e6
     return {
         "preset": data.preset, "seed": data.seed, "segments": len(data.names), "km": round(km, 2),
@@ -385,6 +404,8 @@ def run_city(data: Dataset, *, robots: int = 10, order_seed: int = 0, update_eve
         "rss_mb_start": rss_start, "rss_mb_final": rss_mb(),
         "rss_growth_mb_per_1000": growth, "own_arrays_mb_per_1000": own,
         "rss_mb_peak": max((u["rss_mb"] for u in updates), default=float("nan")),
+        "workers_rss_mb_peak": max((u["workers_rss_mb"] for u in updates), default=0.0),
+        "rss_growth_with_workers_mb_per_1000": growth_with_workers,
         "bytes_received": bytes_in, "robot_kb_per_km": robot_kb_per_km,
         "descriptor_kb_per_km": sum(b["descriptor"] for b in bytes_in.values()) / 1000 / max(km, 1e-9),
         "geometry_kb_per_km": sum(b["geometry"] for b in bytes_in.values()) / 1000 / max(km, 1e-9),
@@ -473,6 +494,10 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
          f"{res['rss_growth_mb_per_1000']:.2f} MB: {res['rss_growth_mb_per_1000'] / res['own_arrays_mb_per_1000']:.1f} "
          f"times the keyframes' own arrays ({res['own_arrays_mb_per_1000']:.2f} MB)"
          if "rss_growth_mb_per_1000" in res else "-"),
+        ("registration workers: anonymous RSS peak; growth of the server with them",
+         f"{res['workers_rss_mb_peak']:.0f} MiB; {res['rss_growth_with_workers_mb_per_1000']:.2f} MB per 1,000 "
+         f"keyframes, {res['rss_growth_with_workers_mb_per_1000'] / res['own_arrays_mb_per_1000']:.1f} times the "
+         f"arrays" if "rss_growth_with_workers_mb_per_1000" in res else "-"),
         ("bytes per robot per km", f"{min(rk):.0f}-{max(rk):.0f} kB/km (median {np.median(rk):.0f}); descriptors "
                                    f"{res['descriptor_kb_per_km']:.0f}, geometry {res['geometry_kb_per_km']:.0f} kB/km "
                                    f"({res['geometry_messages']} sub-maps)" if rk else "-"),
@@ -539,12 +564,18 @@ def plot(res: dict[str, Any], prefix: Path) -> list[Path]:
     out.append(prefix.with_name(prefix.name + "_updates.png"))
     fig.savefig(out[-1], dpi=120)
     plt.close(fig)
+    workers = np.array([x.get("workers_rss_mb", 0.0) for x in u], float)
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.5))
-    a1.plot(kf, rss, ".-", ms=3)
+    a1.plot(kf, rss, ".-", ms=3, label="server process")
+    if workers.any():
+        a1.plot(kf, rss + workers, ".-", ms=3, label="with its registration workers")
+        a1.legend()
     a1.set_xlabel("keyframes held")
     a1.set_ylabel("anonymous RSS [MiB]")
     a1.grid(alpha=0.3)
     a2.plot(wall / 60, rss, ".-", ms=3)
+    if workers.any():
+        a2.plot(wall / 60, rss + workers, ".-", ms=3)
     a2.set_xlabel("merge wall time [min]")
     a2.set_ylabel("anonymous RSS [MiB]")
     a2.grid(alpha=0.3)

@@ -85,3 +85,18 @@ def test_a_niceness_outside_0_19_is_rejected(tmp_path) -> None:
     f.write_text("name: x\nprocesses:\n  - {name: a, command: x, nice: -5}\n")
     with pytest.raises(ConfigError, match="nice"):
         load_scenario(f)
+
+
+def test_the_demo_starts_its_robots_one_after_another_unless_staggered() -> None:
+    """By default each robot's player starts SEQUENTIAL_GAP_S after the one before it
+    stopped (two cores keep up with one agent driving, not two); with a stagger, every
+    that many seconds whatever the drives' lengths."""
+    from automerge_ros.launch.demo import SEQUENTIAL_GAP_S, start_times_s
+
+    durations = {"b": 80.0, "a": 30.0, "c": 50.0}
+    starts = start_times_s(["b", "a", "c"], durations, None)
+    assert starts["a"] - starts["b"] == pytest.approx(80.0 + SEQUENTIAL_GAP_S)
+    assert starts["c"] - starts["a"] == pytest.approx(30.0 + SEQUENTIAL_GAP_S)
+    assert min(starts.values()) == starts["b"] > 0
+    staggered = start_times_s(["b", "a", "c"], durations, 10.0)
+    assert [staggered[s] - staggered["b"] for s in "bac"] == [0.0, 10.0, 20.0]

@@ -37,6 +37,19 @@ def _run(keyframes, update_every=None, config=None, store_path=None) -> MergeRes
     return srv.update()
 
 
+def _server_with(keyframes, config=None) -> MergeServer:
+    """A server holding ``keyframes``, not updated yet."""
+    srv = MergeServer(config or ServerConfig())
+    for kf in keyframes:
+        srv.add_keyframe(kf)
+    return srv
+
+
+def _status(r: MergeResult) -> dict[tuple[str, str], str]:
+    """Each overlap's verdict by its segment pair."""
+    return {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
+
+
 @pytest.fixture(scope="module")
 def offline():
     segs = scenario()
@@ -88,9 +101,7 @@ def test_lookalike_block_is_rejected_by_geometry():
 def test_geometry_is_requested_only_for_verified_keyframes():
     segs = scenario()
     kfs = [dataclasses.replace(kf, submap=None) for kf in _all_keyframes(segs)]
-    srv = MergeServer(ServerConfig())
-    for kf in kfs:
-        srv.add_keyframe(kf)
+    srv = _server_with(kfs)
     r = srv.update()
     assert r.clusters == [["A"], ["B"], ["C"], ["D"]]
     needed = srv.needed_geometry()
@@ -224,8 +235,7 @@ def test_a_contradicted_overlap_is_undone(offline, monkeypatch):
     wrong = min(ref.weights, key=ref.weights.get)
     _corrupt_registration(monkeypatch, wrong)
     r = _run(_all_keyframes(segs))
-    status = {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
-    assert status == {p: ("contradicted" if p == wrong else "accepted") for p in ref.weights}
+    assert _status(r) == {p: ("contradicted" if p == wrong else "accepted") for p in ref.weights}
     assert r.clusters == [["A", "B", "C"], ["D"]] and wrong not in r.weights
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
@@ -240,28 +250,23 @@ def test_a_live_update_keeps_a_contradicted_overlap_out_of_the_graphs(offline, m
     wrong = min(ref.weights, key=ref.weights.get)
     _corrupt_registration(monkeypatch, wrong)
     seen = _spy_on_graphs(monkeypatch)
-    srv = MergeServer(ServerConfig())
-    for kf in _all_keyframes(segs):
-        srv.add_keyframe(kf)
+    srv = _server_with(_all_keyframes(segs))
     first = srv.update()
-
-    def status(r):
-        return {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
 
     def wrong_in(closures) -> bool:
         return any((f.seg_a, f.seg_b) == wrong for f in closures)
 
-    assert status(first)[wrong] == "contradicted" and any(wrong_in(c) for c in seen)
+    assert _status(first)[wrong] == "contradicted" and any(wrong_in(c) for c in seen)
     for _ in range(2):
         seen.clear()
         r = srv.update(verify_budget_s=60.0)
         assert seen and not any(wrong_in(c) for c in seen)
-        assert status(r) == status(first) and r.clusters == first.clusters
+        assert _status(r) == _status(first) and r.clusters == first.clusters
         for s in "BC":
             assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5
     seen.clear()
     once = srv.update()
-    assert any(wrong_in(c) for c in seen) and status(once) == status(first)
+    assert any(wrong_in(c) for c in seen) and _status(once) == _status(first)
 
 
 def test_a_live_update_keeps_a_held_out_segment_out_of_the_graphs(offline, monkeypatch):
@@ -273,29 +278,24 @@ def test_a_live_update_keeps_a_held_out_segment_out_of_the_graphs(offline, monke
     segs, _ = offline
     _corrupt_registration(monkeypatch, ("A", "B"))
     seen = _spy_on_graphs(monkeypatch)
-    srv = MergeServer(ServerConfig(ambiguity_ratio=0.9))
-    for kf in _all_keyframes(segs):
-        srv.add_keyframe(kf)
+    srv = _server_with(_all_keyframes(segs), ServerConfig(ambiguity_ratio=0.9))
     first = srv.update()
-
-    def status(r):
-        return {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
 
     def with_A(closures) -> bool:
         return any("A" in (f.seg_a, f.seg_b) for f in closures)
 
-    assert status(first) == {("A", "B"): "contradicted", ("A", "C"): "contradicted", ("B", "C"): "accepted"}
+    assert _status(first) == {("A", "B"): "contradicted", ("A", "C"): "contradicted", ("B", "C"): "accepted"}
     assert first.clusters == [["A"], ["B", "C"], ["D"]] and any(with_A(c) for c in seen)
     rebuilt = srv.backend.rebuilds.copy()
     for _ in range(2):
         seen.clear()
         r = srv.update(verify_budget_s=60.0)
         assert seen and not any(with_A(c) for c in seen)
-        assert status(r) == status(first) and r.clusters == first.clusters
+        assert _status(r) == _status(first) and r.clusters == first.clusters
     assert set(srv.backend.rebuilds - rebuilt) <= {"incremental"}  # nothing rebuilt: every solve a step
     seen.clear()
     once = srv.update()
-    assert any(with_A(c) for c in seen) and status(once) == status(first) and once.clusters == first.clusters
+    assert any(with_A(c) for c in seen) and _status(once) == _status(first) and once.clusters == first.clusters
 
 
 def _with_a_second_cluster(segs) -> dict:
@@ -319,9 +319,7 @@ def test_a_round_takes_the_previous_solution_of_a_cluster_it_left_unchanged(offl
     segs = _with_a_second_cluster(segs)
 
     def merged():
-        srv = MergeServer(ServerConfig())
-        for kf in _all_keyframes(segs):
-            srv.add_keyframe(kf)
+        srv = _server_with(_all_keyframes(segs))
         return [srv.update(), srv.update(verify_budget_s=budget_s)]  # the second: nothing new
 
     reusing = merged()
@@ -329,7 +327,7 @@ def test_a_round_takes_the_previous_solution_of_a_cluster_it_left_unchanged(offl
     solving = merged()
     first = reusing[0]
     assert first.clusters == [["A", "B", "C"], ["D", "E"]]
-    assert {(o.seg_a, o.seg_b): o.status for o in first.overlaps}[wrong] == "contradicted"
+    assert _status(first)[wrong] == "contradicted"
     assert first.graph_solves.get("reused", 0) >= 1 and "reused" not in solving[0].graph_solves
     for r, s in zip(reusing, solving):
         assert r.clusters == s.clusters and r.links == s.links and len(r.overlaps) == len(s.overlaps)
@@ -398,8 +396,7 @@ def test_overlaps_left_out_of_the_graph_are_still_checked(offline, monkeypatch, 
     r = _run(_all_keyframes(segs), config=ServerConfig(max_graph_overlaps_per_segment=1))
     in_graph = {(f.seg_a, f.seg_b) for f in seen[-1]}
     assert in_graph == set(ref.weights) - {wrong}
-    status = {(o.seg_a, o.seg_b): o.status for o in r.overlaps}
-    assert status[wrong] == ("contradicted" if corrupt else "accepted")
+    assert _status(r)[wrong] == ("contradicted" if corrupt else "accepted")
     assert r.clusters == [["A", "B", "C"], ["D"]]
     for s in "BC":
         assert placement_error_m(segs, "A", s, r.T_map_odom[s]) < 0.5

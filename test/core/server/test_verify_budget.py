@@ -194,3 +194,35 @@ def test_a_live_server_that_updates_while_its_result_needs_it_settles_on_the_one
     assert not saved.needed_geometry and _summary(saved) == _summary(reference)
     for seg, T in reference.T_map_odom.items():
         np.testing.assert_allclose(saved.T_map_odom[seg], T, atol=POSE_ATOL_M, err_msg=seg)
+
+
+def test_a_new_overlap_joins_the_maps_while_it_still_grows() -> None:
+    """B drives along A's road, its keyframes arriving one per live update and its sub-maps
+    answered after each. The A-B overlap's verify pairs reach its newest keyframes, so
+    each update asked for sub-maps that the next update's grown overlap no longer used:
+    it was verified only once B had left A's road. The version whose sub-maps were asked
+    for is verified once they are here, and joins A and B while the overlap still grows;
+    the settled result is still the one-shot merge's."""
+    segs = scenario()
+    segs = {n: segs[n] for n in "AB"}
+    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
+    stream = [dataclasses.replace(kf, submap=None) for n in "AB" for kf in segs[n].keyframes]
+    reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
+    final_matches = max(o.num_matches for o in reference.overlaps if o.status == "accepted")
+    live = MergeServer(ServerConfig(registration_workers=0))
+    joined_at = None  # the A-B overlap's matches when the maps were first joined
+    for kf in stream:
+        live.add_keyframe(kf)
+        r = live.update(100.0)
+        for seg, idx in live.needed_geometry():
+            live.add_geometry(seg, idx, submaps[(seg, idx)])
+        if joined_at is None and r.clusters == [["A", "B"]]:
+            joined_at = max(o.num_matches for o in r.overlaps if o.status != "rejected_registration")
+    assert joined_at is not None and joined_at < 0.5 * final_matches, (joined_at, final_matches)
+    for _ in range(20):
+        if not (r.needs_update or live.needed_geometry()):
+            break
+        for seg, idx in live.needed_geometry():
+            live.add_geometry(seg, idx, submaps[(seg, idx)])
+        r = live.update(100.0)
+    assert _summary(live.update()) == _summary(reference)

@@ -189,6 +189,8 @@ class Verifier:
         self.growing: set[str] = set()  # segments with new keyframes in this update
         self.waiting = 0
         self._verified_matches: dict[tuple[str, str, str], int] = {}  # pair, direction -> matches when last tested
+        # pair, direction -> the version of a new overlap whose sub-maps were asked for (_first_version)
+        self._asked: dict[tuple[str, str, str], OverlapHypothesis] = {}
 
     def begin_update(self, budget_s: float = 0.0, reverify_growth: float = 0.0,
                      growing: set[str] | None = None) -> None:
@@ -223,16 +225,17 @@ class Verifier:
         """This update's verification time so far [s]."""
         return self.icp_s + self.distinct_s
 
-    def _deferred(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate | None:
+    def _deferred(self, h: OverlapHypothesis, T_rough: np.ndarray, wait_for_growth: bool = True) -> Candidate | None:
         """The stand-in of ``h`` when its next step (a test or a registration not cached)
-        waits for more growth or the budget defers it, else None (go on)."""
+        waits for more growth (unless not ``wait_for_growth``) or the budget defers it,
+        else None (go on)."""
         if self.budget_s <= 0:
             return None
-        if self.reverify_growth > 0 and (h.seg_a in self.growing or h.seg_b in self.growing):
+        if wait_for_growth and self.reverify_growth > 0 and (h.seg_a in self.growing or h.seg_b in self.growing):
             before = self._verified_matches.get((h.seg_a, h.seg_b, h.direction))
             if before is not None and len(h.idx_a) < (1.0 + self.reverify_growth) * before:
                 self.waiting += 1
-                return self._interim(h) or Candidate(h, T_rough, None)
+                return self._interim(h) or self._asked_stand_in(h) or Candidate(h, T_rough, None)
         if self.spent_s < 0.5 * self.budget_s:
             return None
         interim = self._interim(h)
@@ -342,7 +345,7 @@ class Verifier:
         candidate = self._verify_distinct(h, T_rough)
         return Candidate(candidate.hypothesis, candidate.T_rough, candidate.verification, distinct)
 
-    def _verify_distinct(self, h: OverlapHypothesis, T_rough: np.ndarray) -> Candidate:
+    def _verify_distinct(self, h: OverlapHypothesis, T_rough: np.ndarray, wait_for_growth: bool = True) -> Candidate:
         A, B = self.segments[h.seg_a], self.segments[h.seg_b]
         rcfg = self.config
         # The pairs depend on the hypothesis only (not on what was registered before), so
@@ -354,14 +357,17 @@ class Verifier:
             cached = self._collect(key)  # without a budget, wait for the worker's answer
         if cached is not None:
             return self._verdict(h, T_rough, Verification.from_dict(cached))
-        wanted = [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
+        wanted = _wanted(h, pairs)
         missing = [k for k in wanted if k not in self.geometry and k not in self.unavailable]
         if missing:
-            self._note_needed(h, missing)
-            return self._interim(h) or Candidate(h, T_rough, None)
+            interim = self._interim(h)
+            if interim is not None:
+                self._note_needed(h, missing)
+                return interim
+            return self._first_version(h, T_rough, missing)
         usable = [(i, j) for i, j in pairs
                   if (h.seg_a, i) in self.geometry and (h.seg_b, j) in self.geometry]
-        stand_in = self._deferred(h, T_rough) if usable else None
+        stand_in = self._deferred(h, T_rough, wait_for_growth) if usable else None
         if stand_in is not None:
             return stand_in
         if usable and self.workers > 0 and self.budget_s > 0:
@@ -380,11 +386,68 @@ class Verifier:
         self.icp_s += time.perf_counter() - t0
         self._verified_matches[(h.seg_a, h.seg_b, h.direction)] = len(h.idx_a)
         verification = Verification.of(res)
+        self._store_verdict(key, verification, wanted, "")
+        return self._verdict(h, T_rough, verification)
+
+    def _store_verdict(self, key: str, verification: Verification, wanted: list[tuple[str, int]],
+                       where: str) -> None:
+        """An overlap's registration verdict into the store (what a restart and every later
+        update read), its sub-maps dropped from memory unless ``keep_geometry``: the same
+        whether this process or a worker (``where``) registered it."""
         self.store.put_registration(key, verification.to_dict())
         if not self.keep_geometry:
             self.store.drop_geometry(wanted)
-        log.debug("registration %s: %s", key, verification)
-        return self._verdict(h, T_rough, verification)
+        log.debug("registration %s%s: %s", key, where, verification)
+
+    def _first_version(self, h: OverlapHypothesis, T_rough: np.ndarray,
+                       missing: list[tuple[str, int]]) -> Candidate:
+        """A new overlap (no version accepted yet) whose sub-maps are missing: with a budget
+        (live), the version whose sub-maps were asked for is verified once they are all
+        here, and stands in for the grown one if accepted (:meth:`_asked_stand_in`).
+
+        An overlap grows while a robot drives along another's road, and its verify pairs
+        reach its newest keyframes (registration.verify_pairs_of), so each update asked
+        for the sub-maps of its current version, and by the next one it had grown past
+        them: a new overlap waited for sub-maps until it stopped growing. In a live demo a
+        robot that met another's road in its last 20 s got its first merged pose only
+        after its drive. The version asked for is kept until it has a verdict, so a slow
+        link cannot make it chase the growth either; a rejected one gives way to the
+        current version. Without a budget the hypothesis waits as it is (the offline
+        merge holds every sub-map, and the final result is the grown overlap's)."""
+        if self.budget_s <= 0:
+            self._note_needed(h, missing)
+            return Candidate(h, T_rough, None)
+        stand_in = self._asked_stand_in(h)
+        if stand_in is not None:
+            return stand_in
+        pair = (h.seg_a, h.seg_b, h.direction)
+        if pair not in self._asked:  # none asked for, or it had its verdict
+            self._asked[pair] = h
+            self._note_needed(h, missing)
+        return Candidate(h, T_rough, None)
+
+    def _asked_stand_in(self, h: OverlapHypothesis) -> Candidate | None:
+        """The version of ``h``'s overlap whose sub-maps were asked for, verified once they
+        are all here, as the stand-in of ``h`` when accepted (None otherwise: its sub-maps
+        are on the way, it is in a worker or deferred, or it was rejected and forgotten)."""
+        pair = (h.seg_a, h.seg_b, h.direction)
+        asked = self._asked.get(pair)
+        if self.budget_s <= 0 or asked is None:
+            return None
+        if not (_spans_overlap(asked.idx_a, h.idx_a) and _spans_overlap(asked.idx_b, h.idx_b)):
+            del self._asked[pair]  # another stretch of the pair
+            return None
+        pairs = verify_pairs_of(asked.idx_a, asked.idx_b, self.config.num_verify_pairs)
+        missing = [k for k in _wanted(asked, pairs) if k not in self.geometry and k not in self.unavailable]
+        if missing:
+            self._note_needed(asked, missing)
+            return None
+        # not held back by reverify_growth: that is for the grown versions, which wait
+        verdict = self._verify_distinct(asked, self.rough(asked), wait_for_growth=False)
+        if verdict.verification is None:
+            return None
+        del self._asked[pair]
+        return self._interim(h)
 
     def _in_background(self, h: OverlapHypothesis, T_rough: np.ndarray, key: str, usable: list[tuple[int, int]],
                        wanted: list[tuple[str, int]]) -> Candidate | None:
@@ -434,12 +497,9 @@ class Verifier:
         for ia, ib, T_init, reseeded, T, fitness, rmse in out.pair_icps:
             self.store.put_registration(_pair_key(h.seg_a, ia, h.seg_b, ib, T_init, reseeded),
                                         _pair_hit(T, fitness, rmse))
-        verification = Verification.of(out.result).to_dict()
-        self.store.put_registration(key, verification)
-        if not self.keep_geometry:
-            self.store.drop_geometry(wanted)
-        log.debug("registration %s (worker): %s", key, verification)
-        return verification
+        verification = Verification.of(out.result)
+        self._store_verdict(key, verification, wanted, " (worker)")
+        return verification.to_dict()
 
     def _verdict(self, h: OverlapHypothesis, T_rough: np.ndarray, verification: Verification) -> Candidate:
         if verification.accepted:  # this overlap's stand-in once it grows (stored: a restart keeps it)
@@ -490,6 +550,11 @@ class Verifier:
             self.store.put_registration(key, hit)
         rmse = float("inf") if hit["rmse_m"] is None else float(hit["rmse_m"])
         return np.asarray(hit["T"]), float(hit["fitness"]), rmse
+
+
+def _wanted(h: OverlapHypothesis, pairs: list[tuple[int, int]]) -> list[tuple[str, int]]:
+    """The sub-maps that registering ``h`` over its verify ``pairs`` reads."""
+    return [(h.seg_a, i) for i, _ in pairs] + [(h.seg_b, j) for _, j in pairs]
 
 
 def _pair_key(seg_a: str, ia: int, seg_b: str, ib: int, T_init: np.ndarray, reseeded: bool) -> str:

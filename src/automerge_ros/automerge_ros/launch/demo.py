@@ -2,7 +2,8 @@
 
 1. simulate the `demo` preset once (reused from --data afterwards);
 2. start the merge server, one agent and one bag player per segment (segments in a
-   random order, staggered), and a recorder, on a ROS_DOMAIN_ID of their own;
+   random order, one after another or staggered), and a recorder, on a ROS_DOMAIN_ID of
+   their own;
 3. wait until every player is done and the server has settled; the recorder saves
    the server's outputs and every agent's global poses;
 4. evaluate against the ground truth and write OUT/report.md and OUT/report.json.
@@ -24,6 +25,20 @@ from automerge_ros.launch.launcher import Launcher, ProcessSpec, Scenario
 
 log = logging.getLogger("automerge.demo")
 
+SEQUENTIAL_GAP_S = 5.0  # between one robot's stop and the next one's start [s, wall]
+TIMEOUT_SPARE_S = 600.0  # the default --timeout-s past the last robot's stop [s, wall]
+
+
+def start_times_s(order: list[str], durations_s: dict[str, float], stagger_s: float | None) -> dict[str, float]:
+    """When each robot's player starts [s after launch, wall]: every ``stagger_s``, or with
+    None one after another (each ``SEQUENTIAL_GAP_S`` after the one before it stopped;
+    ``durations_s``: each drive's length in wall time)."""
+    starts, t = {}, 2.0
+    for seg in order:
+        starts[seg] = t
+        t += stagger_s if stagger_s is not None else durations_s[seg] + SEQUENTIAL_GAP_S
+    return starts
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", type=Path, default=Path("results/demo"),
@@ -34,10 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", type=Path, default=Path("data"),
                         help="where simulated datasets are kept and reused (default: %(default)s)")
     parser.add_argument("--rate", type=float, default=1.0, help="playback rate of the bags (default: real time)")
-    parser.add_argument("--stagger-s", type=float, default=45.0,
-                        help="delay between the starts of consecutive segments (default: %(default)s s: two "
-                             "robots drive at once, which two cores do not always keep up with (README, Demo); "
-                             "with less, more drive at once and fall further behind)")
+    parser.add_argument("--stagger-s", type=float, default=None,
+                        help="delay between the starts of consecutive segments [s] (default: none, the robots "
+                             "drive one after another, each starting %(gap)s s after the one before it stopped: "
+                             "an agent takes about one core, and two cores keep up with one driving robot beside "
+                             "the server, not with two (README, Demo)); with a delay shorter than the drives "
+                             "several robots drive at once, which wants a core per agent"
+                             % {"gap": SEQUENTIAL_GAP_S})
     parser.add_argument("--server-nice", type=int, default=10,
                         help="niceness of the server process, 0-19 (default: %(default)s). On one machine the "
                              "agents must keep pace with their sensors (a scan not registered in time delays "
@@ -45,8 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "update's budget leaves waits for the next (README, Demo)")
     parser.add_argument("--order-seed", type=int, default=None,
                         help="seed of the random start order (default: random)")
-    parser.add_argument("--timeout-s", type=float, default=900.0,
-                        help="give up after this long (default: %(default)s s)")
+    parser.add_argument("--timeout-s", type=float, default=None,
+                        help="give up after this long [s] (default: the last robot's stop plus %(spare)s s)"
+                             % {"spare": TIMEOUT_SPARE_S})
     parser.add_argument("--config-dir", type=Path, default=None,
                         help="directory with agent.yaml and server.yaml (default: the repository's config/)")
     parser.add_argument("--lossy-link", type=float, default=0.0, metavar="DROP",
@@ -90,10 +109,23 @@ LOSSY_REMAP = {"/automerge/descriptors": "/lossy/descriptors", "/automerge/geome
 
 
 def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Path, *, rate: float,
-                   stagger_s: float, order_seed: int | None, timeout_s: float,
+                   stagger_s: float | None, order_seed: int | None, timeout_s: float | None,
                    lossy_link: float = 0.0, server_nice: int = 0) -> Scenario:
+    """The demo's processes. ``stagger_s`` None: the robots drive one after another
+    (start_times_s, from the dataset's ground truth); ``timeout_s`` None: the last robot's
+    stop plus TIMEOUT_SPARE_S."""
+    from automerge_core.sim import load_ground_truth
+
     order = list(segments)
     random.Random(order_seed).shuffle(order)
+    gt = load_ground_truth(dataset)
+    durations_s = {}
+    for seg in order:
+        stamps_ns, _ = gt.poses(seg)
+        durations_s[seg] = float(stamps_ns[-1] - stamps_ns[0]) * 1e-9 / rate
+    starts = start_times_s(order, durations_s, stagger_s)
+    if timeout_s is None:
+        timeout_s = max(starts[s] + durations_s[s] for s in order) + TIMEOUT_SPARE_S
     domain = os.environ.get("ROS_DOMAIN_ID") or str(random.Random().randrange(1, 100))
     procs = [ProcessSpec(
         name="server", command="automerge_server", role="service",
@@ -105,8 +137,8 @@ def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Pa
         procs.append(ProcessSpec(name="link", command="automerge_fault_relay", role="service",
                                  params={"drop_prob": lossy_link, "duplicate_prob": 0.1, "reorder_window": 8,
                                          "seed": 0 if order_seed is None else order_seed}))
-    for k, seg in enumerate(order):
-        start = 2.0 + k * stagger_s
+    for seg in order:
+        start = starts[seg]
         procs.append(ProcessSpec(name=seg, command="automerge_agent", namespace=f"/{seg}", role="service",
                                  params_file=str(config_dir / "agent.yaml"), start_after_s=start - 1.0,
                                  remap=dict(LOSSY_REMAP) if lossy_link > 0 else {},
@@ -122,7 +154,7 @@ def build_scenario(dataset: Path, segments: list[str], out: Path, config_dir: Pa
         params={"agents": order, "out_dir": str(out), "expect_segments": len(order), "settle_s": 15.0,
                 "timeout_s": timeout_s},
     ))
-    log.info("start order: %s (ROS_DOMAIN_ID=%s)", ", ".join(order), domain)
+    log.info("start order: %s (ROS_DOMAIN_ID=%s)", ", ".join(f"{s} at {starts[s]:.0f} s" for s in order), domain)
     env = {"ROS_DOMAIN_ID": domain}
     profile = config_dir / "fastdds_large_data.xml"
     if profile.is_file() and "FASTRTPS_DEFAULT_PROFILES_FILE" not in os.environ:
