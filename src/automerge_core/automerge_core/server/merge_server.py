@@ -249,6 +249,7 @@ class MergeServer:
         self._segments: dict[str, SegmentArrays] = {}
         self._matchers: dict[tuple[str, str], PairMatcher] = {}
         self._grew: set[str] = set()  # segments with new keyframes since the previous update
+        self._cluster_of: dict[str, int] = {}  # the previous update's cluster of each segment
         self._last_grew: dict[str, int] = {}  # segment -> revision of the update it last grew in
         self._stored_pairs: set[tuple[str, str]] = set()  # settled pairs whose hypotheses are stored
         self._hypotheses: dict[tuple[str, str], list[OverlapHypothesis]] = {}
@@ -430,7 +431,7 @@ class MergeServer:
         log.debug("update %d (budget %g s)", self._revision, verify_budget_s)
         segs = self._active()
         self._match_new_keyframes(segs)
-        self.verifier.begin_update(verify_budget_s, self.config.reverify_growth, self._grew)
+        self.verifier.begin_update(verify_budget_s, self.config.reverify_growth, self._grew, self._cluster_of)
         clock.lap("match")
         self.verifier.released = set()
         candidates = self._verify_hypotheses()
@@ -448,6 +449,7 @@ class MergeServer:
         self._probation = {_candidate_key(candidates[k]) for k in consensus.by_residual}
         self._held = {_candidate_key(candidates[k]) for k in consensus.held}
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
+        self._cluster_of = dict(consensus.cluster_of)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
         self.store.replace_ledger([ledger_record(o) for o in result.overlaps], consensus.weights)

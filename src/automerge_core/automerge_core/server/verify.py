@@ -191,9 +191,10 @@ class Verifier:
         self._verified_matches: dict[tuple[str, str, str], int] = {}  # pair, direction -> matches when last tested
         # pair, direction -> the version of a new overlap whose sub-maps were asked for (_first_version)
         self._asked: dict[tuple[str, str, str], OverlapHypothesis] = {}
+        self.cluster_of: dict[str, int] = {}  # the previous update's clusters (begin_update)
 
     def begin_update(self, budget_s: float = 0.0, reverify_growth: float = 0.0,
-                     growing: set[str] | None = None) -> None:
+                     growing: set[str] | None = None, cluster_of: dict[str, int] | None = None) -> None:
         """A new update, which may spend ``budget_s`` [s] of wall time verifying (the
         distinctiveness tests and the sub-map registrations that are not cached; 0: no
         limit). Past half of it, a hypothesis that only refines an accepted overlap (one
@@ -213,8 +214,12 @@ class Verifier:
         other grows at every update, and each of its versions is a new hypothesis: tested
         and registered at every step, a city's growing overlaps took the whole budget and
         more, and the new ones waited behind them. Without a budget (offline, a save, the
-        final result) every hypothesis is verified as it is."""
+        final result) every hypothesis is verified as it is.
+
+        cluster_of: the previous update's cluster of each segment (for :meth:`_first_version`:
+        which overlaps could join two maps)."""
         self.budget_s, self.icp_s, self.distinct_s, self.deferred = float(budget_s), 0.0, 0.0, 0
+        self.cluster_of = dict(cluster_of or {})
         self.reverify_growth = float(reverify_growth) if budget_s > 0 else 0.0
         self.growing, self.waiting = set(growing or ()), 0
         for key in [k for k, (future, _, _) in self._jobs.items() if future.done()]:
@@ -402,8 +407,9 @@ class Verifier:
     def _first_version(self, h: OverlapHypothesis, T_rough: np.ndarray,
                        missing: list[tuple[str, int]]) -> Candidate:
         """A new overlap (no version accepted yet) whose sub-maps are missing: with a budget
-        (live), the version whose sub-maps were asked for is verified once they are all
-        here, and stands in for the grown one if accepted (:meth:`_asked_stand_in`).
+        (live), if it could join two maps (its segments were in different clusters at the
+        previous update), the version whose sub-maps were asked for is verified once they
+        are all here, and stands in for the grown one if accepted (:meth:`_asked_stand_in`).
 
         An overlap grows while a robot drives along another's road, and its verify pairs
         reach its newest keyframes (registration.verify_pairs_of), so each update asked
@@ -412,9 +418,12 @@ class Verifier:
         robot that met another's road in its last 20 s got its first merged pose only
         after its drive. The version asked for is kept until it has a verdict, so a slow
         link cannot make it chase the growth either; a rejected one gives way to the
-        current version. Without a budget the hypothesis waits as it is (the offline
-        merge holds every sub-map, and the final result is the grown overlap's)."""
-        if self.budget_s <= 0:
+        current version. Inside one map, or without a budget, the hypothesis waits as it is:
+        in the city (an update every 200 keyframes), verifying the early version of every
+        new overlap doubled the backlog of registrations, and an overlap inside a cluster
+        only refines a map its robots already share; the offline merge holds every sub-map,
+        and the final result is the grown overlap's."""
+        if self.budget_s <= 0 or self._joined(h):
             self._note_needed(h, missing)
             return Candidate(h, T_rough, None)
         stand_in = self._asked_stand_in(h)
@@ -434,8 +443,8 @@ class Verifier:
         asked = self._asked.get(pair)
         if self.budget_s <= 0 or asked is None:
             return None
-        if not (_spans_overlap(asked.idx_a, h.idx_a) and _spans_overlap(asked.idx_b, h.idx_b)):
-            del self._asked[pair]  # another stretch of the pair
+        if self._joined(h) or not (_spans_overlap(asked.idx_a, h.idx_a) and _spans_overlap(asked.idx_b, h.idx_b)):
+            del self._asked[pair]  # joined by other overlaps meanwhile, or another stretch of the pair
             return None
         pairs = verify_pairs_of(asked.idx_a, asked.idx_b, self.config.num_verify_pairs)
         missing = [k for k in _wanted(asked, pairs) if k not in self.geometry and k not in self.unavailable]
@@ -448,6 +457,11 @@ class Verifier:
             return None
         del self._asked[pair]
         return self._interim(h)
+
+    def _joined(self, h: OverlapHypothesis) -> bool:
+        """Both segments were in one cluster at the previous update."""
+        a, b = self.cluster_of.get(h.seg_a), self.cluster_of.get(h.seg_b)
+        return a is not None and a == b
 
     def _in_background(self, h: OverlapHypothesis, T_rough: np.ndarray, key: str, usable: list[tuple[int, int]],
                        wanted: list[tuple[str, int]]) -> Candidate | None:
