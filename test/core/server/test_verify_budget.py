@@ -210,7 +210,7 @@ def test_a_new_overlap_joins_the_maps_while_it_still_grows() -> None:
     reference = serve(MergeServer(ServerConfig()), stream, lambda s, i: submaps[(s, i)])
     final_matches = max(o.num_matches for o in reference.overlaps if o.status == "accepted")
     live = MergeServer(ServerConfig(registration_workers=0))
-    joined_at = None  # the A-B overlap's matches when the maps were first joined
+    joined_at = None  # the matches of the A-B overlap version that first joined the maps
     for kf in stream:
         live.add_keyframe(kf)
         r = live.update(100.0)
