@@ -363,7 +363,7 @@ class Verifier:
         if cached is not None:
             return self._verdict(h, T_rough, Verification.from_dict(cached))
         wanted = _wanted(h, pairs)
-        missing = [k for k in wanted if k not in self.geometry and k not in self.unavailable]
+        missing = self._missing(wanted)
         if missing:
             interim = self._interim(h)
             if interim is not None:
@@ -446,8 +446,7 @@ class Verifier:
         if self._joined(h) or not (_spans_overlap(asked.idx_a, h.idx_a) and _spans_overlap(asked.idx_b, h.idx_b)):
             del self._asked[pair]  # joined by other overlaps meanwhile, or another stretch of the pair
             return None
-        pairs = verify_pairs_of(asked.idx_a, asked.idx_b, self.config.num_verify_pairs)
-        missing = [k for k in _wanted(asked, pairs) if k not in self.geometry and k not in self.unavailable]
+        missing = self._missing(_wanted(asked, verify_pairs_of(asked.idx_a, asked.idx_b, self.config.num_verify_pairs)))
         if missing:
             self._note_needed(asked, missing)
             return None
@@ -457,6 +456,10 @@ class Verifier:
             return None
         del self._asked[pair]
         return self._interim(h)
+
+    def _missing(self, wanted: list[tuple[str, int]]) -> list[tuple[str, int]]:
+        """The sub-maps of ``wanted`` neither stored nor known to be gone."""
+        return [k for k in wanted if k not in self.geometry and k not in self.unavailable]
 
     def _joined(self, h: OverlapHypothesis) -> bool:
         """Both segments were in one cluster at the previous update."""
