@@ -226,3 +226,51 @@ def test_a_new_overlap_joins_the_maps_while_it_still_grows() -> None:
             live.add_geometry(seg, idx, submaps[(seg, idx)])
         r = live.update(100.0)
     assert _summary(live.update()) == _summary(reference)
+
+
+def test_an_overlap_inside_one_map_waits_until_it_stops_growing() -> None:
+    """The early version of a new overlap is verified only where it could join two maps.
+    A and B are merged before C drives A's road backwards, meeting A's end first and then
+    the stretch B shares: once C-A has joined C to the map, the C-B overlap only refines
+    it, and is verified when C has left B's road (in the city, verifying the early version
+    of every new overlap doubled the backlog of registrations)."""
+    segs = scenario()
+    segs = {n: segs[n] for n in "ABC"}
+    submaps = {(kf.segment_id, kf.index): kf.submap for s in segs.values() for kf in s.keyframes}
+    stream = [dataclasses.replace(kf, submap=None) for n in "ABC" for kf in segs[n].keyframes]
+    live = MergeServer(ServerConfig(registration_workers=0))
+
+    def answer() -> None:
+        for seg, idx in live.needed_geometry():
+            live.add_geometry(seg, idx, submaps[(seg, idx)])
+
+    def c_b(r) -> list:
+        return [o for o in r.overlaps if {o.seg_a, o.seg_b} == {"B", "C"}]
+
+    n_ab = sum(len(segs[n].keyframes) for n in "AB")
+    for kf in stream[:n_ab]:
+        live.add_keyframe(kf)
+    r = live.update(100.0)
+    for _ in range(20):  # A and B merged and settled before C drives
+        if not (r.needs_update or live.needed_geometry()):
+            break
+        answer()
+        r = live.update(100.0)
+    assert r.clusters == [["A", "B"]]
+    joined = False  # C in A and B's map
+    early = []  # C-B overlaps accepted while C still drove, with their matches
+    for kf in stream[n_ab:]:
+        live.add_keyframe(kf)
+        r = live.update(100.0)
+        answer()
+        joined = joined or r.clusters == [["A", "B", "C"]]
+        early += [o.num_matches for o in c_b(r) if o.status == "accepted" and o.num_matches > 0]
+    assert joined  # C-A joined C while it drove (the early version of a join)
+    for _ in range(20):
+        if not (r.needs_update or live.needed_geometry()):
+            break
+        answer()
+        r = live.update(100.0)
+    final = max(o.num_matches for o in c_b(r) if o.status == "accepted")
+    assert all(m == final for m in early), (early, final)
+    live.close()

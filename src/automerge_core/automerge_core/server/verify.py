@@ -265,8 +265,7 @@ class Verifier:
         """Keyframe sub-maps the hypotheses verified since :meth:`start` wait for, the most
         valuable first (:meth:`_note_needed`; ties by key). A robot on a thin link answers
         in this order (automerge_core.link.budget), so its bytes go where they merge most."""
-        keys = [k for k in self.needed if k not in self.geometry and k not in self.unavailable]
-        return sorted(keys, key=lambda k: (-self.needed[k], k))
+        return sorted(self._missing(list(self.needed)), key=lambda k: (-self.needed[k], k))
 
     def _note_needed(self, h: OverlapHypothesis, missing: list[tuple[str, int]]) -> None:
         """Note the sub-maps ``h`` waits for, with the expected gain of each: the overlap's
