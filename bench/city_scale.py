@@ -455,6 +455,31 @@ def missed_by_verdict(res: dict[str, Any]) -> dict[str, int]:
     return out
 
 
+def links_between_parts(res: dict[str, Any]) -> list[dict[str, Any]]:
+    """Why an expected cluster came out in several parts: the true overlaps of 50 m or more
+    between segments of one expected cluster that the server put in different clusters, each
+    with the server's verdict on the pair ("accepted": verified, but the spectral clustering
+    keeps the link cut, ``clustering.merge_back_ratio``; else the missed overlap's verdict, as
+    :func:`missed_by_verdict` names it), longest first."""
+    cluster_of = {s: i for i, c in enumerate(res["clusters_found"]) for s in c}
+    statuses: dict[frozenset[str], set[str]] = {}
+    for r in res.get("overlap_records", []):
+        statuses.setdefault(frozenset((r["a"], r["b"])), set()).add(r["status"])
+    longest: dict[frozenset[str], float] = {}
+    for o in res.get("true_overlaps", []):
+        pair = frozenset((o["a"], o["b"]))
+        if o["length_m"] >= 50 and cluster_of.get(o["a"]) != cluster_of.get(o["b"]):
+            longest[pair] = max(longest.get(pair, 0.0), float(o["length_m"]))
+    out = []
+    for pair, length in sorted(longest.items(), key=lambda kv: (-kv[1], sorted(kv[0]))):
+        got = statuses.get(pair, set())
+        verdict = next((v for v in ("accepted", "contradicted", "rejected_registration", "ambiguous") if v in got),
+                       "no verdict")
+        a, b = sorted(pair)
+        out.append({"a": a, "b": b, "length_m": length, "verdict": verdict})
+    return out
+
+
 def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
     ov = res["overlaps"]
     multi = [c for c in res["clusters_ate"].values() if len(c["segments"]) > 1]
@@ -478,6 +503,9 @@ def markdown(res: dict[str, Any], full: dict[str, Any] | None = None) -> str:
         ("misalignment where two merged segments share a road (overlaps >= 50 m)", _misalignment(res)),
         ("clusters expected / found", f"{len(res['clusters_expected'])} / {len(res['clusters_found'])} "
                                       f"({'match' if res['clusters_match'] else 'DIFFERENT'})"),
+        ("true overlaps (>= 50 m) between the found parts of an expected cluster, the server's verdict",
+         "; ".join(f"{x['a']}-{x['b']} {x['length_m']:.0f} m {x['verdict']}" for x in links_between_parts(res))
+         or "none"),
         ("merged keyframe ATE (clusters of >= 2)",
          f"max {max_cluster_ate(res):.3f} m, median {np.median([c['ate_rmse_m'] for c in multi]):.3f} m over "
          f"{len(multi)} clusters" if multi else "no cluster of two segments"),

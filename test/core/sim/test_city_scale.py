@@ -79,6 +79,23 @@ def test_tiny_merges_into_the_expected_clusters(tiny) -> None:
     assert res["geometry_messages"] > 0 and all(v > 0 for v in res["robot_kb_per_km"].values())
     table = bench.markdown(res)
     assert "| overlap precision / recall (>= 50 m) | 1.000 / 1.000" in table
+    assert "between the found parts of an expected cluster, the server's verdict | none |" in table
+
+
+def test_the_links_between_the_parts_of_a_split_cluster_carry_the_servers_verdict() -> None:
+    bench = _bench()
+    res = {"clusters_found": [["a", "b"], ["c"], ["d"]],
+           "true_overlaps": [{"a": "a", "b": "b", "length_m": 300.0}, {"a": "b", "b": "c", "length_m": 80.0},
+                             {"a": "c", "b": "b", "length_m": 120.0}, {"a": "a", "b": "d", "length_m": 40.0},
+                             {"a": "c", "b": "d", "length_m": 60.0}],
+           "overlap_records": [{"a": "c", "b": "b", "status": "rejected_registration"},
+                               {"a": "b", "b": "c", "status": "accepted"},
+                               {"a": "a", "b": "d", "status": "accepted"}]}
+    # inside a found cluster and shorter than 50 m: not listed; a pair's longest stretch;
+    # "accepted" before the misses' verdicts (a verified link that the clustering cut)
+    assert bench.links_between_parts(res) == [
+        {"a": "b", "b": "c", "length_m": 120.0, "verdict": "accepted"},
+        {"a": "c", "b": "d", "length_m": 60.0, "verdict": "no verdict"}]
 
 
 def test_a_budgeted_stream_ends_with_the_one_shot_result(tiny) -> None:
