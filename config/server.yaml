@@ -80,6 +80,7 @@
       odom_sigma_rad: 0.005
       closure_sigma_m: 0.3
       closure_sigma_rad: 0.02
+      closure_sigma_z_m: 0.3          # a closure's height [m] (5: the city's ATE down, the small cities' up; docs/results.md)
       robust_kernel: cauchy
       robust_k: 1.0
       prior_sigma: 0.0001

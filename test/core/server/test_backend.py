@@ -184,6 +184,34 @@ def test_closure_residuals_in_one_pass_are_each_closures_residual():
     one_by_one = [closure_residual_m(poses, c) for c in closures]
     np.testing.assert_allclose(closure_residuals_m(poses, closures), one_by_one, rtol=1e-12, atol=1e-9)
     assert closure_residuals_m(poses, []).shape == (0,)
+    w = rng.uniform(0.05, 1.0, size=len(closures))  # the height weighed, one weight per closure
+    one_by_one = [closure_residual_m(poses, c, float(wi)) for c, wi in zip(closures, w)]
+    np.testing.assert_allclose(closure_residuals_m(poses, closures, w), one_by_one, rtol=1e-12, atol=1e-9)
+
+
+def test_a_closure_loose_in_height_gives_way_in_height_only():
+    """Closures of two overlaps that disagree by 4 m in height, interleaved 10 m apart (what
+    one registered transform per overlap carries over a drifting stretch). With
+    closure_sigma_z_m at the horizontal sigma the robust kernel keeps one overlap and the
+    other's closures miss by 4 m, over the consistency rounds' 3 m: it would be judged
+    contradicted. Loose in height, the residuals weigh the height as the closures hold it;
+    the horizontal fit is as good either way."""
+    A, B = _two_segments(drift=0.0)
+    odom = {"A": _odom(A), "B": _odom(B)}
+    lift = make_T(None, [0.0, 0.0, 4.0])
+    closures = _closures(A, B, every=10) + [ClosureFactor(c.seg_a, c.idx_a + 2, c.seg_b, c.idx_b + 2,
+                                                          inv_T(A.T_world_kf[c.idx_a + 2]) @ B.T_world_kf[c.idx_b + 2]
+                                                          @ lift) for c in _closures(A, B, every=10)[:-1]]
+    init = {"B": _warm_start(A, B)}
+    n = len(odom["B"])
+    rel_true = inv_T(A.T_world_kf[:n]) @ B.T_world_kf
+    worst = {}
+    for sigma_z in (0.3, 5.0):
+        sol = PoseGraphBackend(BackendConfig(closure_sigma_z_m=sigma_z)).solve("A", odom, closures, init)
+        rel = inv_T(sol.poses["A"][:n]) @ sol.poses["B"]
+        assert np.median(np.linalg.norm(rel[:, :2, 3] - rel_true[:, :2, 3], axis=1)) < 0.2, sigma_z
+        worst[sigma_z] = max(sol.residuals_m.values())
+    assert worst[0.3] > 3.0 and worst[5.0] < 0.5, worst
 
 
 def test_fit_T_map_odom_recovers_a_rigid_offset_on_a_straight_line():

@@ -80,7 +80,19 @@ class BackendConfig:
 
     odom_sigma_m, odom_sigma_rad: std-dev of a between-factor of consecutive
         keyframes (translation per axis [m], rotation per axis [rad]).
-    closure_sigma_m, closure_sigma_rad: std-dev of an inter-segment closure.
+    closure_sigma_m, closure_sigma_rad: std-dev of an inter-segment closure (translation
+        per horizontal axis of keyframe A's frame [m], rotation per axis [rad]).
+    closure_sigma_z_m: std-dev of a closure's height (z of keyframe A's frame) [m]; closure
+        residuals (:func:`closure_residuals_m`, what the consistency rounds judge) weigh the
+        height by closure_sigma_m / closure_sigma_z_m. Every closure of an overlap is implied
+        by its one registered T_odomA_odomB, so away from the registered sub-map pairs it
+        carries both segments' odometry drift, which is largest in height on the simulated
+        city (6.4 m over 1.6 km against 2.8 m lateral). There the closures of long overlaps
+        bend the maps by metres in height, and the rounds reject true overlaps elsewhere as
+        contradicted: at 5 m the city's recall went from 0.921 to 0.937 and its largest
+        cluster's ATE from 7.8 to 5.6 m (3.8 to 2.5 m on a second drift draw), but the
+        small cities' ATE rose by 1-6 % (their short overlaps hold height well) and one more
+        cluster split (docs/results.md, 2026-12-25). Hence the default: as the other axes.
     robust_kernel: "cauchy" or "huber" (on closures).
     robust_k: the kernel's parameter (in whitened units).
     prior_sigma: std-dev of the anchor prior (translation m / rotation rad).
@@ -104,6 +116,7 @@ class BackendConfig:
     odom_sigma_rad: float = 0.005
     closure_sigma_m: float = 0.3
     closure_sigma_rad: float = 0.02
+    closure_sigma_z_m: float = 0.3
     robust_kernel: str = "cauchy"
     robust_k: float = 1.0
     prior_sigma: float = 1e-4
@@ -117,7 +130,7 @@ class BackendConfig:
         if self.robust_kernel not in ("cauchy", "huber"):
             raise ConfigError("backend.robust_kernel must be 'cauchy' or 'huber'")
         if min(self.odom_sigma_m, self.odom_sigma_rad, self.closure_sigma_m,
-               self.closure_sigma_rad, self.prior_sigma) <= 0:
+               self.closure_sigma_rad, self.closure_sigma_z_m, self.prior_sigma) <= 0:
             raise ConfigError("backend sigmas must be positive")
         if self.isam_extra_updates < 0 or self.live_extra_updates < 0:
             raise ConfigError("backend.isam_extra_updates and live_extra_updates must be >= 0")
@@ -156,14 +169,20 @@ class ClusterSolution:
     T_map_group: dict[str, np.ndarray] = field(default_factory=dict)
 
 
-def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor) -> float:
-    """Translation [m] by which the poses (T_map_keyframe per segment) miss a closure."""
+def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor, z_weight: float = 1.0) -> float:
+    """Translation [m] by which the poses (T_map_keyframe per segment) miss a closure, its
+    height (z of keyframe A's frame) weighted by ``z_weight`` (1: the full 3-D distance)."""
     pred = inv_T(poses[c.seg_a][c.idx_a]) @ poses[c.seg_b][c.idx_b]
-    return float(np.linalg.norm((inv_T(c.T_a_b) @ pred)[:3, 3]))
+    R_ab = c.T_a_b[:3, :3]
+    d = R_ab @ (inv_T(c.T_a_b) @ pred)[:3, 3]  # the miss in keyframe A's frame
+    d[2] *= z_weight
+    return float(np.linalg.norm(d))
 
 
-def closure_residuals_m(poses: dict[str, np.ndarray], closures: list[ClosureFactor]) -> np.ndarray:
-    """(len(closures),) closure_residual_m of each closure, in one pass per segment.
+def closure_residuals_m(poses: dict[str, np.ndarray], closures: list[ClosureFactor],
+                        z_weight: float | np.ndarray = 1.0) -> np.ndarray:
+    """(len(closures),) closure_residual_m of each closure (``z_weight``: one, or one per
+    closure), in one pass per segment.
 
     The translation of T_a_b^-1 P_a^-1 P_b is R_ab^T (R_a^T (t_b - t_a) - t_ab), whose norm is
     that of R_a^T (t_b - t_a) - t_ab: no 4x4 products. A live update's consistency rounds
@@ -187,7 +206,9 @@ def closure_residuals_m(poses: dict[str, np.ndarray], closures: list[ClosureFact
         P_a[a] = P[idx[0, a]]
         t_b[b] = P[idx[1, b], :3, 3]
     local = np.einsum("nji,nj->ni", P_a[:, :3, :3], t_b - P_a[:, :3, 3])
-    return np.linalg.norm(local - t_ab, axis=1)
+    d = local - t_ab
+    d[:, 2] *= z_weight
+    return np.linalg.norm(d, axis=1)
 
 
 def fit_T_map_odom(T_odom_kf: np.ndarray, T_map_kf: np.ndarray) -> np.ndarray:
@@ -330,13 +351,23 @@ class PoseGraphBackend:
 
         c = self.config
         odom = gtsam.noiseModel.Diagonal.Sigmas(np.array([c.odom_sigma_rad] * 3 + [c.odom_sigma_m] * 3))
-        base = gtsam.noiseModel.Diagonal.Sigmas(
-            np.array([c.closure_sigma_rad] * 3 + [c.closure_sigma_m] * 3))
+        base = gtsam.noiseModel.Diagonal.Sigmas(self._closure_sigmas())
         est = (gtsam.noiseModel.mEstimator.Cauchy if c.robust_kernel == "cauchy"
                else gtsam.noiseModel.mEstimator.Huber).Create(c.robust_k)
         closure = gtsam.noiseModel.Robust.Create(est, base)
         prior = gtsam.noiseModel.Isotropic.Sigma(6, c.prior_sigma)
         return odom, closure, prior, est
+
+    def _closure_sigmas(self) -> np.ndarray:
+        """(6,) [rx, ry, rz, x, y, z] std-devs of an overlap's closure."""
+        c = self.config
+        return np.array([c.closure_sigma_rad] * 3 + [c.closure_sigma_m] * 2 + [c.closure_sigma_z_m])
+
+    def z_weights(self, closures: list[ClosureFactor]) -> np.ndarray:
+        """Per closure, the weight of its height in its residual (closure_residuals_m): its
+        horizontal over its vertical std-dev, the configured ones or its own."""
+        default = self.config.closure_sigma_m / self.config.closure_sigma_z_m
+        return np.array([default if c.sigmas is None else float(c.sigmas[3] / c.sigmas[5]) for c in closures])
 
     @staticmethod
     def _key(slot: int, index: int) -> int:
@@ -408,7 +439,7 @@ class PoseGraphBackend:
                       sorted(set(st.slots) - set(odom)), sorted(set(odom) - set(st.slots)))
         t_start = time.perf_counter()
         odom_noise, base_noise, prior_noise, robust = self._noises()
-        closure_sigmas = np.array([self.config.closure_sigma_rad] * 3 + [self.config.closure_sigma_m] * 3)
+        closure_sigmas = self._closure_sigmas()
         odom_sigmas = np.array([self.config.odom_sigma_rad] * 3 + [self.config.odom_sigma_m] * 3)
         k = self.config.keyframes_per_variable
 
@@ -609,5 +640,6 @@ class PoseGraphBackend:
         T_map_group = {g: allT[np.searchsorted(keys, self._group_key(st, g))] for g in groups}
         for g, members in groups.items():
             poses.update((s, T_map_group[g] @ P) for s, P in members.items())
-        res = dict(zip([c.key() for c in closures], closure_residuals_m(poses, closures).tolist()))
+        res = dict(zip([c.key() for c in closures],
+                       closure_residuals_m(poses, closures, self.z_weights(closures)).tolist()))
         return ClusterSolution(T_map_odom, poses, res, T_map_group)

@@ -232,7 +232,8 @@ class ClusterGraphs:
         for j, f in link_factors.items():
             link_residuals[j] = sol.residuals_m[f.key()]  # (the backend gives every closure's)
         if left_out:  # judged by the poses the graph settled on
-            judged_r = closure_residuals_m(sol.poses, [f for _, mine in left_out for f in mine]).tolist()
+            out_f = [f for _, mine in left_out for f in mine]
+            judged_r = closure_residuals_m(sol.poses, out_f, self.backend.z_weights(out_f)).tolist()
             at = 0
             for k, mine in left_out:
                 by_overlap[k], at = judged_r[at: at + len(mine)], at + len(mine)

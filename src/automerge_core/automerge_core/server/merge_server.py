@@ -85,7 +85,8 @@ class ServerConfig:
     max_buffered_per_segment: out-of-order keyframes held per segment while
         waiting for the gap to fill; more are rejected (>= 0).
     consistency_tolerance_m: an overlap whose closures' median residual in its
-        cluster's optimized graph exceeds this is contradicted and dropped [m, > 0].
+        cluster's optimized graph exceeds this is contradicted and dropped [m, > 0]
+        (the height weighted as the closures hold it, backend.closure_residuals_m).
     max_consistency_rounds: drop-and-recluster rounds per update (>= 0).
     ambiguity_ratio: a segment whose contradicted overlaps weigh at least this
         times its remaining ones is held out of its cluster (all its overlaps
