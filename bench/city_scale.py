@@ -444,15 +444,28 @@ def missed_by_verdict(res: dict[str, Any]) -> dict[str, int]:
     contradicted, rejected_registration, ambiguous among its records, else "no verdict" (no
     hypothesis, or one left unverified and forgotten because both segments hold
     max_verified_overlaps_per_segment heavier accepted overlaps)."""
-    statuses: dict[tuple[str, str], set[str]] = {}
-    for r in res.get("overlap_records", []):
-        statuses.setdefault((r["a"], r["b"]), set()).add(r["status"])
+    statuses = _statuses_by_pair(res)
     out: dict[str, int] = {}
     for a, b in res["overlaps"]["missed"]:
-        got = statuses.get((a, b), set()) | statuses.get((b, a), set())
-        verdict = next((v for v in ("contradicted", "rejected_registration", "ambiguous") if v in got), "no verdict")
+        verdict = _verdict(statuses.get(frozenset((a, b)), set()))
         out[verdict] = out.get(verdict, 0) + 1
     return out
+
+
+def _statuses_by_pair(res: dict[str, Any]) -> dict[frozenset[str], set[str]]:
+    """The server's statuses of each pair's overlap records (both orders, every direction)."""
+    statuses: dict[frozenset[str], set[str]] = {}
+    for r in res.get("overlap_records", []):
+        statuses.setdefault(frozenset((r["a"], r["b"])), set()).add(r["status"])
+    return statuses
+
+
+MISSED_VERDICTS = ("contradicted", "rejected_registration", "ambiguous")
+
+
+def _verdict(statuses: set[str], order: tuple[str, ...] = MISSED_VERDICTS) -> str:
+    """The first status of ``order`` among a pair's, else "no verdict"."""
+    return next((v for v in order if v in statuses), "no verdict")
 
 
 def links_between_parts(res: dict[str, Any]) -> list[dict[str, Any]]:
@@ -462,9 +475,7 @@ def links_between_parts(res: dict[str, Any]) -> list[dict[str, Any]]:
     keeps the link cut, ``clustering.merge_back_ratio``; else the missed overlap's verdict, as
     :func:`missed_by_verdict` names it), longest first."""
     cluster_of = {s: i for i, c in enumerate(res["clusters_found"]) for s in c}
-    statuses: dict[frozenset[str], set[str]] = {}
-    for r in res.get("overlap_records", []):
-        statuses.setdefault(frozenset((r["a"], r["b"])), set()).add(r["status"])
+    statuses = _statuses_by_pair(res)
     longest: dict[frozenset[str], float] = {}
     for o in res.get("true_overlaps", []):
         pair = frozenset((o["a"], o["b"]))
@@ -472,9 +483,7 @@ def links_between_parts(res: dict[str, Any]) -> list[dict[str, Any]]:
             longest[pair] = max(longest.get(pair, 0.0), float(o["length_m"]))
     out = []
     for pair, length in sorted(longest.items(), key=lambda kv: (-kv[1], sorted(kv[0]))):
-        got = statuses.get(pair, set())
-        verdict = next((v for v in ("accepted", "contradicted", "rejected_registration", "ambiguous") if v in got),
-                       "no verdict")
+        verdict = _verdict(statuses.get(pair, set()), ("accepted", *MISSED_VERDICTS))
         a, b = sorted(pair)
         out.append({"a": a, "b": b, "length_m": length, "verdict": verdict})
     return out

@@ -173,8 +173,7 @@ def closure_residual_m(poses: dict[str, np.ndarray], c: ClosureFactor, z_weight:
     """Translation [m] by which the poses (T_map_keyframe per segment) miss a closure, its
     height (z of keyframe A's frame) weighted by ``z_weight`` (1: the full 3-D distance)."""
     pred = inv_T(poses[c.seg_a][c.idx_a]) @ poses[c.seg_b][c.idx_b]
-    R_ab = c.T_a_b[:3, :3]
-    d = R_ab @ (inv_T(c.T_a_b) @ pred)[:3, 3]  # the miss in keyframe A's frame
+    d = pred[:3, 3] - c.T_a_b[:3, 3]  # the miss in keyframe A's frame (closure_residuals_m)
     d[2] *= z_weight
     return float(np.linalg.norm(d))
 

@@ -450,7 +450,7 @@ class MergeServer:
         self._probation = {_candidate_key(candidates[k]) for k in consensus.by_residual}
         self._held = {_candidate_key(candidates[k]) for k in consensus.held}
         self.graphs.freeze_settled(consensus.clusters, consensus.solution, self._settled)
-        self._cluster_of = dict(consensus.cluster_of)
+        self._cluster_of = consensus.cluster_of  # (begin_update copies it)
         self._settle_segments()
         result = self._result(segs, candidates, consensus)
         self.store.replace_ledger([ledger_record(o) for o in result.overlaps], consensus.weights)
